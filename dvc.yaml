@@ -17,3 +17,26 @@ stages:
       - backgrounds.val
     outs:
       - data/etr
+  ik:
+    cmd: python -m pipeline.ik
+    deps:
+      - pipeline/ik.py
+      - pipeline/robot.py
+      - pipeline/nico_arm.py
+      - pipeline/board.py
+      - pipeline/noise.py
+      - pipeline/common.py
+      # read only with ik.target: actual (per-sample noisy targets)
+      - data/etr/samples.parquet
+      - data/etr/layouts.parquet
+    params:
+      # ik.target: actual also reads render.noise; it is not declared here, so that in the
+      # default grid mode a noise change does not rerun ik. actual.parquet records the noise it
+      # was solved for and shards refuses labels solved for other noise.
+      - seed
+      - backgrounds.board
+      - ik
+    outs:
+      - data/ik
+      - reports/ik.png:
+          cache: false

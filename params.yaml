@@ -47,7 +47,7 @@ backgrounds:
     margin: 0.02
     block_size: 0.026
     levels: 8
-    origin_in_torso: [0.40, -0.04, 0.52]   # board origin (far right corner) in NICO's torso frame
+    origin_in_torso: [0.33, -0.05, 0.37]   # board origin (far right corner) in NICO's torso frame (ik: levels 0-6 all reachable)
   # --- synthetic photos only (source: synthetic); the ground truth goes to data/backgrounds/truth
   camera:              # the one simulated lab camera of all 15 photos and the calibration views
     size: [1920, 1080]
@@ -60,9 +60,94 @@ backgrounds:
   supersample: 1          # pinhole render scale before the distortion warp (pyrender adds 4x MSAA)
   sensor: {blur_px: 0.7, shot_noise: 0.0006, read_noise: 0.004, vignetting: 0.18}
 
+calibrate:
+  intrinsics: views      # views: calibrateCamera over data/backgrounds/views; known: use `known`
+  known: null            # {K: [[fx,0,cx],[0,fy,cy],[0,0,1]], dist: [k1,k2,p1,p2,k3]} for intrinsics: known
+  min_views: 3           # fewer views with a detectable board is an error
+  pnp: {reproj_threshold_px: 2.0, confidence: 0.999, iterations: 500}
+  max_rmse_px: 1.0       # a photo whose board reprojects worse stops the stage
+
+render:
+  workers: 0             # render processes, each with its own EGL context; 0 = all cores
+  jpeg_quality: 90       # of the 990 x 540 JPEG bytes in data/renders/<id>.parquet (~95 KB each)
+  noise:                 # the paper's per-block pose noise of variants 1-3 (pipeline.noise; ik reads it too)
+    scale: 0.10          # +- fraction per dimension
+    rot_xy_deg: 6.0      # +- about the block's x and y axes, through its centroid
+    rot_z_deg: 10.0      # +- about z
+    displacement: 0.01   # +- metres along each board axis
+  light:                 # the virtual directional light, drawn per sample (clean ones too)
+    elevation_deg: [35, 80]   # above the board plane
+    azimuth_deg: [0, 360]     # about the board's z axis
+    intensity: [1.6, 3.2]     # times the photo's exposure factor (from its white squares)
+    ambient: [0.25, 0.45]     # likewise
+    tint: 0.08                # +- per-channel colour factor
+  background:            # the photo's contrast (about its mean) and lightness, per sample
+    contrast: [0.8, 1.2]
+    lightness: [-20, 20] # 8-bit levels
+  material:
+    roughness: 0.65      # pyrender metallic-roughness material, non-metal
+    grain: 0.10          # std of the grainy texture on every block (fraction of full brightness)
+  shadow:                # the blocks' cast shadow on the photo (directional light onto the board plane)
+    strength: [0.25, 0.45]
+    blur_px: 2.5
+
+ik:
+  target: grid           # grid: label a sample with its target's cell (the paper); actual: solve per sample for its noisy block pose
+  rest: [0, 0, 0, 0, 0, 0]               # arm hanging down: the start of step A (rad, nico_arm.JOINT_NAMES order)
+  prepare_in_board: [0.14, 0.12, 0.20]   # step A: grasp point lifted 20 cm above the board's middle (board frame, m)
+  hover: {B: 0.08, C: 0.03}              # steps B and C: grasp point this high above the target (m); D: on it
+  reach_tol: 0.001                       # reachable = final (step D) grasp-site error <= this (m)
+  workers: 2                             # processes for `actual` (per-sample) solves; grid runs in one
+  solver:                # pipeline.robot.IKSettings: mink + DAQP, position exact, orientation soft
+    orientation_cost: 0.05               # grasp from above: fingers along `approach` (a soft task)
+    approach: [0, 0, -1]                 # finger axis target in the torso frame: straight down
+    posture_cost: 0.05                   # soft pull to `posture` (step A) or to the previous step's angles (B-D)
+    posture: [0.0, -1.2, 0.2, -1.3, 0.0, -0.45]  # arm forward, elbow bent, hand down over the board
+    max_iters: 60                        # phase 1 (position + orientation + posture)
+    polish_iters: 30                     # phase 2 (position only)
+    step_tol: 1.0e-5                     # phase 1 stops below this joint step (rad)
+    position_tol: 2.0e-5                 # phase 2 stops below this position error (m)
+    damping: 1.0e-3                      # Levenberg-Marquardt damping of each QP step
+
 shards:
   rows_per_file: 1000      # samples per data/shards/<split>/part-NNNNN.parquet
   row_group_size: 64       # rows per Parquet row group: the loader's unit of reading (~5 MB)
   shuffle: true            # on-disk order: a seeded permutation of each split (false: canonical order)
   min_target_visible: 0.0  # a target flagged hidden, or visible below this fraction, excludes its sample
   compression: zstd        # Parquet codec of the columns other than the JPEG bytes (stored as they are)
+
+train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 32k iterations, batch 1)
+  backbone: resnet152    # resnet18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121
+  pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
+  norm: auto             # batch norm: auto = frozen with pretrained weights, trainable without; or batch|frozen
+  trainable_layers: 5    # ResNet stages that train (5 = all)
+  input_size: [990, 540] # [width, height] the images are resized to
+  size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
+  iterations: 32000
+  batch_size: 1          # per process
+  seed: 0                # initial weights and data order; the paper's three repetitions are seeds 0, 1, 2
+  loss: {reg: 1.0, cls: 1.0, vis: 1.0}   # l1 SL1 + l2 FL + l3 MSE; 0 turns a task off
+  optimizer: {lr: 1.0e-5, betas: [0.9, 0.999], eps: 1.0e-9}   # Adam
+  plateau_every: 1000    # check the mean primary MSE (total loss when vis is off) every this many iterations
+  plateau_patience: 2    # reduce the lr after this many checks without improvement
+  plateau_factor: 0.1
+  checkpoint_every: 1000 # resume state (checkpoints/train/state.pt) every this many iterations
+  log_every: 100         # dvclive points: mean of each loss over this many iterations
+  workers: 2             # DataLoader processes per training process
+  anchors:               # the original implementation's tuned anchors (P3-P7, strides 8..128)
+    sizes: [30, 53, 90, 100, 150]
+    ratios: [0.5, 1.0, 1.5]
+    scales: [1.0, 1.26, 1.587]
+  language:              # Transformer encoder over the word ids
+    max_tokens: 64       # the semantic nodes' width; a longer training sentence is an error
+    d_model: 128
+    heads: 4
+    layers: 2
+    ff_dim: 256
+    dropout: 0.1
+  visuomotor:
+    visual_nodes: 4      # per anchor, like box regression
+    semantic_nodes: 4    # per token
+    hidden: [900, 900]   # sigmoid dense layers before the 6 sigmoid joints
+    fusion: paper        # paper: every anchor's nodes (~365M weights in the first dense layer at 990 x 540); pooled: cheaper
+    pooled_size: [9, 16] # [height, width] each FPN level is pooled to, for fusion: pooled
