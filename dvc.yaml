@@ -17,6 +17,82 @@ stages:
       - backgrounds.val
     outs:
       - data/etr
+  backgrounds:
+    # Real photos: set backgrounds.source to a folder and add that folder to these deps (e.g.
+    # `- photos`), so that DVC sees a replaced photo; see pipeline/backgrounds.py.
+    cmd: python -m pipeline.backgrounds
+    deps:
+      - pipeline/backgrounds.py
+      - pipeline/scenery.py
+      - pipeline/board.py
+      - pipeline/nico_arm.py
+      - pipeline/common.py
+    params:
+      - seed
+      - backgrounds.source
+      - backgrounds.ids
+      - backgrounds.val
+      - backgrounds.distractors
+      - backgrounds.board.squares
+      - backgrounds.board.square_size
+      - backgrounds.board.margin
+      - backgrounds.board.origin_in_torso
+      - backgrounds.camera
+      - backgrounds.calibration_views
+      - backgrounds.supersample
+      - backgrounds.sensor
+    outs:
+      - data/backgrounds
+  calibrate:
+    # one instance per photo: intrinsics from the shared views (identical in every instance),
+    # undistortion and PnP from its own photo, so a changed photo recalibrates only itself
+    foreach: ${backgrounds.ids}
+    do:
+      cmd: python -m pipeline.calibrate ${item}
+      deps:
+        - pipeline/calibrate.py
+        - pipeline/calibration.py
+        - pipeline/board.py
+        - pipeline/common.py
+        - data/backgrounds/${item}.png
+        - data/backgrounds/views
+      params:
+        - backgrounds.board.squares
+        - backgrounds.board.square_size
+        - calibrate
+      outs:
+        - data/calibration/${item}.json
+        - data/calibration/${item}.png
+  render:
+    # one stage per background: a changed photo or calibration re-renders only its own samples
+    foreach: ${backgrounds.ids}
+    do:
+      cmd: python -m pipeline.render --background ${item}
+      deps:
+        - pipeline/render.py
+        - pipeline/ar_render.py
+        - pipeline/board.py
+        - pipeline/blocks.py
+        - pipeline/noise.py
+        - pipeline/common.py
+        - data/etr/samples.parquet
+        - data/etr/layouts.parquet
+        - data/calibration/${item}.json
+        - data/calibration/${item}.png
+      params:
+        - seed
+        - backgrounds.board.squares
+        - backgrounds.board.square_size
+        - backgrounds.board.block_size
+        - backgrounds.board.levels
+        - render.jpeg_quality
+        - render.noise
+        - render.light
+        - render.background
+        - render.material
+        - render.shadow
+      outs:
+        - data/renders/${item}.parquet
   ik:
     cmd: python -m pipeline.ik
     deps:

@@ -56,7 +56,7 @@ backgrounds:
     cx: 964.3
     cy: 536.8
     dist: [-0.115, 0.092, 0.0007, -0.0005, -0.028]   # OpenCV k1 k2 p1 p2 k3
-  calibration_views: 12   # dedicated checkerboard shots (data/backgrounds/views) for calibrateCamera
+  calibration_views: 10   # dedicated checkerboard shots (data/backgrounds/views) for calibrateCamera
   supersample: 1          # pinhole render scale before the distortion warp (pyrender adds 4x MSAA)
   sensor: {blur_px: 0.7, shot_noise: 0.0006, read_noise: 0.004, vignetting: 0.18}
 
@@ -134,6 +134,7 @@ train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 3
   checkpoint_every: 1000 # resume state (checkpoints/train/state.pt) every this many iterations
   log_every: 100         # dvclive points: mean of each loss over this many iterations
   workers: 2             # DataLoader processes per training process
+  worker_start: spawn    # spawn|forkserver|fork: forked workers can deadlock on thread pools the parent started
   anchors:               # the original implementation's tuned anchors (P3-P7, strides 8..128)
     sizes: [30, 53, 90, 100, 150]
     ratios: [0.5, 1.0, 1.5]

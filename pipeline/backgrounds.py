@@ -1,0 +1,163 @@
+"""Stage `backgrounds`: the 15 background photos (1920 x 1080) of a checkerboard sheet on a table.
+
+`backgrounds.source: synthetic` (default) renders them (pipeline/scenery.py) together with
+`backgrounds.calibration_views` dedicated checkerboard views taken by the same simulated camera,
+and writes the ground truth apart (data/backgrounds/truth/, for tests and benchmarks only).
+
+`backgrounds.source: <folder>` imports real photos instead: <folder>/<id>.png|.jpg|.jpeg for every
+id in params, and optionally <folder>/views/*.png|.jpg, the lab's calibration shots of the same
+camera. Without views, the photos themselves are copied as views, so the intrinsics come jointly
+from all photos (then one changed photo legitimately recalibrates all). Photos of another 16:9
+size are resized to 1920 x 1080 (views by the same factor); anything else is an error.
+
+Outputs: data/backgrounds/<id>.png, data/backgrounds/views/*.png + views.json (the list
+`calibrate` uses), data/backgrounds/truth/<id>.json and truth/views/*.json (synthetic only),
+data/backgrounds/manifest.json.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.board import Board
+from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_bytes, write_json
+
+OUT = Path("data/backgrounds")
+PHOTO_SIZE = (1920, 1080)
+PHOTO_EXTS = (".png", ".jpg", ".jpeg")
+log = get_logger("backgrounds")
+
+
+def encode_png(img_bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def find_photo(folder: Path, bg_id: str) -> Path:
+    """<folder>/<id>.png|.jpg|.jpeg (exactly one)."""
+    hits = [folder / f"{bg_id}{ext}" for ext in PHOTO_EXTS if (folder / f"{bg_id}{ext}").is_file()]
+    hits += [p for p in folder.glob(f"{bg_id}.*") if p.suffix.lower() in PHOTO_EXTS and p not in hits]
+    if not hits:
+        raise InputError(folder, f"photo {bg_id}", f"no {bg_id}.png/.jpg/.jpeg in the folder")
+    if len(hits) > 1:
+        raise InputError(folder, f"photo {bg_id}", f"several candidates: {sorted(p.name for p in hits)}")
+    return hits[0]
+
+
+def load_photo(path: Path, size: tuple[int, int] = PHOTO_SIZE) -> tuple[np.ndarray, str | None]:
+    """A BGR photo at `size`; 16:9 photos of another size are resized (returned note says so)."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(path, "image", "cannot be read as an image")
+    h, w = img.shape[:2]
+    if (w, h) == size:
+        return img, None
+    if abs(w * size[1] - h * size[0]) > max(w, h) * 0.002:
+        raise InputError(path, "image size", f"{w} x {h} is not {size[0]}:{size[1]} (need {size[0]} x {size[1]})")
+    interp = cv2.INTER_AREA if w > size[0] else cv2.INTER_CUBIC
+    return cv2.resize(img, size, interpolation=interp), f"resized from {w} x {h}"
+
+
+def import_photos(folder: Path, ids: Sequence[str], out: Path) -> dict[str, Any]:
+    """Copy user photos (and views, or the photos as views) into `out`; returns the manifest."""
+    if not folder.is_dir():
+        raise InputError(folder, "backgrounds.source", "folder does not exist")
+    notes: dict[str, str] = {}
+    for bg_id in tqdm(ids, desc="import photos"):
+        path = find_photo(folder, bg_id)
+        img, note = load_photo(path)
+        if note:
+            notes[bg_id] = note
+        write_bytes(out / f"{bg_id}.png", encode_png(img))
+        log.info("read %s -> %s%s", path, out / f"{bg_id}.png", f" ({note})" if note else "")
+    vdir = folder / "views"
+    view_files = sorted(p for p in vdir.glob("*") if p.suffix.lower() in PHOTO_EXTS) if vdir.is_dir() else []
+    views = []
+    if view_files:
+        for p in tqdm(view_files, desc="import views"):
+            img, _ = load_photo(p)
+            name = f"{p.stem}.png"
+            write_bytes(out / "views" / name, encode_png(img))
+            views.append({"file": name, "source": str(p)})
+        origin = f"{len(views)} calibration views from {vdir}"
+    else:
+        for bg_id in ids:
+            name = f"{bg_id}.png"
+            write_bytes(out / "views" / name, (out / name).read_bytes())
+            views.append({"file": name, "source": f"photo {bg_id}"})
+        origin = "no views folder: the photos themselves serve as calibration views (intrinsics shared by all)"
+    log.info("views: %s", origin)
+    write_json(out / "views" / "views.json", {"views": views, "origin": origin})
+    return {"source": str(folder), "ids": list(ids), "views": len(views), "views_origin": origin, "resized": notes}
+
+
+def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Render the photos, the calibration views and their ground truth into `out`."""
+    from pipeline import scenery as sc  # pyrender/EGL only when rendering
+
+    bg = params["backgrounds"]
+    seed = int(params["seed"])
+    board = Board.from_params(bg["board"])
+    cam = sc.CameraModel.from_params(bg["camera"])
+    if tuple(cam.size) != PHOTO_SIZE:
+        raise InputError("params.yaml", "backgrounds.camera.size", f"must be {list(PHOTO_SIZE)}")
+    sensor = sc.Sensor.from_params(bg.get("sensor", {}))
+    ids, val, distract = list(bg["ids"]), set(bg["val"]), set(bg["distractors"])
+    for key, group in (("val", val), ("distractors", distract)):
+        unknown = sorted(group - set(ids))
+        if unknown:
+            raise InputError("params.yaml", f"backgrounds.{key}", f"ids not in backgrounds.ids: {unknown}")
+    renderer = sc.PhotoRenderer(cam, int(bg.get("supersample", 1)))
+    log.info("camera fx=%.1f fy=%.1f cx=%.1f cy=%.1f dist=%s; pinhole render %s",
+             cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], cam.dist.tolist(), renderer.render_size)
+    kinds = {}
+    try:
+        for index, bg_id in enumerate(tqdm(ids, desc="render backgrounds")):
+            photo, truth = sc.render_background(renderer, board, sensor, seed, bg_id, index,
+                                                val=bg_id in val, distractors=bg_id in distract)
+            write_bytes(out / f"{bg_id}.png", encode_png(photo[:, :, ::-1]))
+            write_json(out / "truth" / f"{bg_id}.json", truth)
+            kinds[bg_id] = {"table": truth["kind"], "split": truth["split"], "distractors": truth["distractors"]}
+        views = []
+        for k in tqdm(range(int(bg["calibration_views"])), desc="render calibration views"):
+            photo, truth = sc.render_view(renderer, board, sensor, seed, k)
+            name = f"view{k:02d}.png"
+            write_bytes(out / "views" / name, encode_png(photo[:, :, ::-1]))
+            write_json(out / "truth" / "views" / f"view{k:02d}.json", truth)
+            views.append({"file": name, "source": "synthetic"})
+    finally:
+        renderer.close()
+    origin = f"{len(views)} synthetic calibration views of the same camera"
+    write_json(out / "views" / "views.json", {"views": views, "origin": origin})
+    return {"source": "synthetic", "ids": ids, "views": len(views), "views_origin": origin, "scenes": kinds}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    clock = Stopwatch()
+    params = load_params()
+    bg = params["backgrounds"]
+    source = str(bg.get("source", "synthetic"))
+    log.info("read params.yaml: backgrounds.source=%s, %d ids", source, len(bg["ids"]))
+    if OUT.exists():  # our own output: stale photos, views or truth must not survive a rerun
+        log.info("removing the previous %s/", OUT)
+        shutil.rmtree(OUT)
+    if source == "synthetic":
+        manifest = synthesize(params, OUT)
+    else:
+        manifest = import_photos(Path(source), list(bg["ids"]), OUT)
+    write_json(OUT / "manifest.json", manifest)
+    log.info("wrote %d photos and %d calibration views to %s/ in %.1f s",
+             len(manifest["ids"]), manifest["views"], OUT, clock.seconds)
+
+
+if __name__ == "__main__":
+    main()
