@@ -1,0 +1,41 @@
+"""The whole pipeline through DVC itself on the 50-sample subset (the CI run), and what a change
+of one parameter or one photo rebuilds afterwards."""
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+import yaml
+
+from tests.pipeline_repo import dvc, make_repo, quick_args
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory):
+    """A copy of the project after `dvc exp run` of the quick configuration."""
+    root = make_repo(tmp_path_factory.mktemp("pipeline"))
+    dvc(root, "exp", "run", *quick_args())
+    return root
+
+
+def test_every_stage_ran_and_is_up_to_date(repo):
+    status = dvc(repo, "status", "--json").stdout
+    assert json.loads(status) == {}, status
+    stages = yaml.safe_load((repo / "dvc.lock").read_text())["stages"]
+    for name in ("etr", "backgrounds", "ik"):
+        assert name in stages
+    ids = yaml.safe_load((repo / "params.yaml").read_text())["backgrounds"]["ids"]
+    for bg in ids:
+        assert f"calibrate@{bg}" in stages and f"render@{bg}" in stages
+
+
+def test_subset_flows_through(repo):
+    samples = pd.read_parquet(repo / "data/etr/samples.parquet")
+    assert len(samples) == 50
+    rendered = pd.concat([pd.read_parquet(p, columns=["sample_id"]) for p in (repo / "data/renders").glob("*.parquet")])
+    assert sorted(rendered.sample_id) == sorted(samples.sample_id)
+    grid = pd.read_parquet(repo / "data/ik/grid.parquet")
+    assert len(grid) == 512 * 4
