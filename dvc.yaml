@@ -3,6 +3,7 @@ stages:
   etr:
     cmd: python -m pipeline.etr
     deps:
+      - inputs/etr        # a real treebank goes here (etr.source: inputs/etr)
       - pipeline/etr.py
       - pipeline/etr_format.py
       - pipeline/etr_generator.py
@@ -18,10 +19,10 @@ stages:
     outs:
       - data/etr
   backgrounds:
-    # Real photos: set backgrounds.source to a folder and add that folder to these deps (e.g.
-    # `- photos`), so that DVC sees a replaced photo; see pipeline/backgrounds.py.
+    # Real photos: put them in inputs/photos and set backgrounds.source: inputs/photos
     cmd: python -m pipeline.backgrounds
     deps:
+      - inputs/photos
       - pipeline/backgrounds.py
       - pipeline/scenery.py
       - pipeline/board.py
