@@ -117,3 +117,54 @@ stages:
       - data/ik
       - reports/ik.png:
           cache: false
+  shards:
+    cmd: python -m pipeline.shards
+    deps:
+      - pipeline/shards.py
+      - pipeline/common.py
+      - pipeline/blocks.py
+      - pipeline/nico_arm.py
+      - data/etr/samples.parquet
+      - data/etr/layouts.parquet
+      - data/renders
+      - data/ik
+    params:
+      - seed
+      - subset
+      - backgrounds.ids
+      - ik.target
+      - render.noise      # checked against the noise of per-sample labels (ik.target: actual)
+      - shards
+    outs:
+      - data/shards
+  train:
+    # torchrun --nproc_per_node N -m pipeline.train for DDP; the resume state persists across runs
+    cmd: python -m pipeline.train
+    deps:
+      - pipeline/train.py
+      - pipeline/common.py
+      - pipeline/blocks.py
+      - model/network.py
+      - model/language.py
+      - model/visuomotor.py
+      - model/config.py
+      - model/checkpoint.py
+      - model/vocab.py
+      - model/data.py
+      - data/shards
+    params:
+      - train
+    outs:
+      - models
+      - data/train:          # resume state (model + optimiser + data position), kept across runs
+          persist: true
+          cache: false
+    metrics:
+      - metrics/train/metrics.json:
+          cache: false
+          persist: true
+    plots:
+      - metrics/train/plots/metrics:
+          x: step
+          cache: false
+          persist: true

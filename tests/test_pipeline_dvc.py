@@ -25,7 +25,7 @@ def test_every_stage_ran_and_is_up_to_date(repo):
     status = dvc(repo, "status", "--json").stdout
     assert json.loads(status) == {}, status
     stages = yaml.safe_load((repo / "dvc.lock").read_text())["stages"]
-    for name in ("etr", "backgrounds", "ik"):
+    for name in ("etr", "backgrounds", "ik", "shards", "train"):
         assert name in stages
     ids = yaml.safe_load((repo / "params.yaml").read_text())["backgrounds"]["ids"]
     for bg in ids:
@@ -39,3 +39,27 @@ def test_subset_flows_through(repo):
     assert sorted(rendered.sample_id) == sorted(samples.sample_id)
     grid = pd.read_parquet(repo / "data/ik/grid.parquet")
     assert len(grid) == 512 * 4
+
+
+def test_shards_manifest(repo):
+    man = json.loads((repo / "data/shards/manifest.json").read_text())
+    samples = pd.read_parquet(repo / "data/etr/samples.parquet")
+    kept = man["splits"]["train"] + man["splits"]["val"]
+    assert kept + len(man["excluded"]) == len(samples) == 50
+    assert man["splits"]["train"] > 0 and man["splits"]["val"] > 0
+    assert all(e["reason"] for e in man["excluded"])
+    for key in ("per_class", "per_cell", "per_variant"):
+        assert man[key]
+    parts = sorted((repo / "data/shards").glob("*/part-*.parquet"))
+    rows = pd.concat([pd.read_parquet(p, columns=["sample_id"]) for p in parts])
+    assert rows.sample_id.is_unique and len(rows) == kept
+
+
+def test_train_wrote_a_loadable_model(repo):
+    from model.checkpoint import load
+
+    model = load(repo / "models")
+    assert model.step == 20
+    assert len(model.class_names) == 16 and len(model.tokenizer) > 10
+    metrics = json.loads((repo / "metrics/train/metrics.json").read_text())
+    assert metrics, metrics

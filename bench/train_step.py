@@ -1,0 +1,137 @@
+"""One training step (forward + backward + Adam step, batch 1) of the visuomotor model vs a plain
+torchvision RetinaNet with the same backbone, anchors and input size, measured in the same run.
+
+    python bench/train_step.py                       # resnet18 and resnet50 at 990 x 540, CPU
+    python bench/train_step.py --backbones resnet152 --reps 20 --warmup 3   # e.g. on a GPU
+
+Per backbone one subprocess builds the baseline, the paper's fusion and the pooled option and
+times their steps interleaved (round robin; median), so that load from other processes falls on
+all alike. Prints seconds per step, images/s, the ratio to the baseline, parameter counts, the
+training state per model (fp32 weights + gradients + Adam moments) and the process's peak memory.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def build(backbone: str, variant: str, size: tuple[int, int], device):
+    """(model, optimiser, step function) for one variant: retinanet | paper | pooled."""
+    import torch
+
+    from model.config import ModelConfig
+    from model.network import build_baseline_retinanet, build_model
+    from pipeline.train import TrainParams, make_optimizer
+
+    torch.manual_seed(0)
+    fusion = "pooled" if variant == "pooled" else "paper"
+    cfg = ModelConfig(backbone=backbone, input_size=size, vocab_size=200, fusion=fusion)
+    model = (build_baseline_retinanet(cfg) if variant == "retinanet" else build_model(cfg)).to(device).train()
+    opt = make_optimizer(model, TrainParams())  # the stage's optimiser (fused Adam) for every model
+    w, h = size
+    image = torch.rand(1, 3, h, w, device=device)
+    scale = torch.tensor([w / 990, h / 540, w / 990, h / 540], device=device)
+    targets = [{"boxes": torch.tensor([[100.0, 80.0, 140.0, 125.0], [400.0, 200.0, 450.0, 260.0],
+                                       [700.0, 300.0, 735.0, 330.0]], device=device) * scale,
+                "labels": torch.tensor([1, 5, 12], device=device)}]
+    tokens = torch.randint(2, 200, (1, 14), device=device)
+    joints = torch.rand(1, 6, device=device)
+
+    def step() -> None:
+        if variant == "retinanet":
+            total = sum(model(image, targets).values())
+        else:
+            total = model(image, tokens, tokens != 0, targets, joints)[0]["total"]
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return model, step
+
+
+def one(backbone: str, variants: list[str], size: tuple[int, int], reps: int, warmup: int, threads: int) -> list[dict]:
+    """Build the variants in one process and time their steps interleaved (round robin), so that
+    load from other processes falls on all of them alike; median seconds per step."""
+    import statistics
+
+    import torch
+
+    from model.network import parameter_count
+
+    torch.set_num_threads(threads)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    built = {v: build(backbone, v, size, device) for v in variants}
+    for _ in range(warmup):
+        for _, step in built.values():
+            step()
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for _ in range(reps):
+        for v, (_, step) in built.items():
+            t0 = time.perf_counter()
+            step()
+            times[v].append(time.perf_counter() - t0)
+    out = []
+    for v, (model, _) in built.items():
+        sec = statistics.median(times[v])
+        trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        out.append({"backbone": backbone, "variant": v, "sec_per_step": sec, "images_per_s": 1 / sec,
+                    "params_M": parameter_count(model) / 1e6,
+                    "visuomotor_M": parameter_count(model.visuomotor) / 1e6 if v != "retinanet" else 0.0,
+                    # weights + gradients + Adam's two moments, fp32
+                    "state_GiB": 16 * trainable / 2**30,
+                    "device": "cpu" if device.type == "cpu" else torch.cuda.get_device_name()})
+    peak = (torch.cuda.max_memory_allocated() if device.type == "cuda"
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024) / 2**30
+    for r in out:
+        r["process_peak_GiB"] = peak
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backbones", nargs="+", default=["resnet18", "resnet50"])
+    ap.add_argument("--variants", nargs="+", default=["retinanet", "paper", "pooled"])
+    ap.add_argument("--size", nargs=2, type=int, default=[990, 540], metavar=("W", "H"))
+    ap.add_argument("--reps", type=int, default=2, help="timed steps per model (a CPU step takes seconds)")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    size = (a.size[0], a.size[1])
+    if a.one:
+        print(json.dumps(one(a.one, a.variants, size, a.reps, a.warmup, a.threads)))
+        return
+    print(f"train step, batch 1, {size[0]} x {size[1]}, {a.warmup} warm-up + {a.reps} timed steps each, "
+          f"interleaved, median; {a.threads} thread(s)")
+    print(f"{'backbone':<11}{'model':<11}{'s/step':>9}{'img/s':>8}{'ratio':>7}{'params M':>10}{'head M':>8}"
+          f"{'state GiB':>10}")
+    for backbone in a.backbones:
+        cmd = [sys.executable, __file__, "--one", backbone, "--variants", *a.variants, "--size", *map(str, size),
+               "--reps", str(a.reps), "--warmup", str(a.warmup), "--threads", str(a.threads)]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            print(f"{backbone:<11} failed: {res.stderr.strip().splitlines()[-1:]}")
+            continue
+        rows = json.loads(res.stdout.strip().splitlines()[-1])
+        base = next((r["sec_per_step"] for r in rows if r["variant"] == "retinanet"), None)
+        for r in rows:
+            ratio = f"{r['sec_per_step'] / base:.2f}x" if base else "-"
+            print(f"{backbone:<11}{r['variant']:<11}{r['sec_per_step']:>9.3f}{r['images_per_s']:>8.3f}{ratio:>7}"
+                  f"{r['params_M']:>10.1f}{r['visuomotor_M']:>8.1f}{r['state_GiB']:>10.2f}   {r['device']}")
+        print(f"{backbone:<11}peak memory of the process holding all {len(rows)} models: "
+              f"{rows[0]['process_peak_GiB']:.2f} GiB", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""The model's configuration as one dataclass: backbone, input size, anchors, language encoder,
+visuomotor head, loss weights and detection post-processing; round-trips through plain dicts."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from pipeline.blocks import CLASS_NAMES
+
+BACKBONES = (
+    "resnet18", "resnet34", "resnet50", "resnet101", "resnet152",
+    "mobilenet_v2", "mobilenet_v3_large", "mobilenet_v3_small", "densenet121",
+)
+FUSIONS = ("paper", "pooled")
+NORMS = ("auto", "batch", "frozen")
+
+
+@dataclass
+class ModelConfig:
+    """Everything needed to build the network (and nothing about how it is trained)."""
+
+    backbone: str = "resnet152"
+    input_size: tuple[int, int] = (990, 540)  # (width, height): every image is resized to this
+    size_divisible: int = 32  # the batched image is padded to a multiple (torchvision's default)
+    norm: str = "auto"  # auto: frozen batch norm with pretrained weights, trainable without
+    trainable_layers: int = 5  # ResNet stages left trainable (5 = all, as the paper)
+    fpn_channels: int = 256
+    class_names: tuple[str, ...] = CLASS_NAMES
+    # Anchors: the original implementation's tuned values (paper.md), strides 8..128 (P3-P7).
+    anchor_sizes: tuple[float, ...] = (30, 53, 90, 100, 150)
+    anchor_ratios: tuple[float, ...] = (0.5, 1.0, 1.5)
+    anchor_scales: tuple[float, ...] = (1.0, 1.26, 1.587)
+    # Language encoder (Transformer over token ids; id 0 is padding).
+    vocab_size: int = 2
+    max_tokens: int = 48
+    d_model: int = 128
+    heads: int = 4
+    layers: int = 2
+    ff_dim: int = 256
+    dropout: float = 0.1
+    # Visuomotor head.
+    visual_nodes: int = 4  # values per anchor of the visual-node subnet (like box regression)
+    semantic_nodes: int = 4  # dense units per token of the encoded sentence
+    hidden: tuple[int, ...] = (900, 900)
+    joints: int = 6
+    fusion: str = "paper"  # paper: every anchor's nodes; pooled: pyramid pooled to pooled_size
+    pooled_size: tuple[int, int] = (9, 16)  # (height, width) per level for fusion=pooled
+    # Loss weights: l1 * SL1(boxes) + l2 * FL(classes) + l3 * MSE(joints); 0 turns a task off.
+    loss_reg: float = 1.0
+    loss_cls: float = 1.0
+    loss_vis: float = 1.0
+    # Detection post-processing (torchvision's RetinaNet defaults).
+    score_thresh: float = 0.05
+    nms_thresh: float = 0.5
+    detections_per_img: int = 300
+    topk_candidates: int = 1000
+
+    def __post_init__(self) -> None:
+        # Lists from YAML/JSON become tuples so that configs compare and hash alike.
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, list):
+                setattr(self, f.name, tuple(v))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the key when a value cannot build a model."""
+        def bad(key: str, why: str) -> ValueError:
+            return ValueError(f"model config: {key}={getattr(self, key)!r}: {why}")
+
+        if self.backbone not in BACKBONES:
+            raise bad("backbone", f"expected one of {BACKBONES}")
+        if len(self.input_size) != 2 or min(self.input_size) < 32:
+            raise bad("input_size", "expected [width, height], both >= 32")
+        if self.size_divisible <= 0 or self.size_divisible % 32:
+            raise bad("size_divisible", "must be a positive multiple of 32 (the C5 stride)")
+        if self.norm not in NORMS:
+            raise bad("norm", f"expected one of {NORMS}")
+        if not 0 <= self.trainable_layers <= 5:
+            raise bad("trainable_layers", "expected 0..5")
+        if len(self.anchor_sizes) != 5:
+            raise bad("anchor_sizes", "expected 5 sizes, one per level P3-P7")
+        if not self.anchor_ratios or not self.anchor_scales:
+            raise bad("anchor_ratios", "ratios and scales must be non-empty")
+        if len(self.class_names) < 1 or len(set(self.class_names)) != len(self.class_names):
+            raise bad("class_names", "expected distinct names")
+        if self.d_model % self.heads:
+            raise bad("d_model", f"must be divisible by heads={self.heads}")
+        if self.vocab_size < 2 or self.max_tokens < 1:
+            raise bad("vocab_size", "vocabulary needs <pad> and <unk>; max_tokens >= 1")
+        if self.fusion not in FUSIONS:
+            raise bad("fusion", f"expected one of {FUSIONS}")
+        if len(self.pooled_size) != 2 or min(self.pooled_size) < 1:
+            raise bad("pooled_size", "expected [height, width] >= 1")
+        for key in ("loss_reg", "loss_cls", "loss_vis"):
+            if getattr(self, key) < 0 or not math.isfinite(getattr(self, key)):
+                raise bad(key, "loss weights must be finite and >= 0")
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    @property
+    def anchors_per_location(self) -> int:
+        return len(self.anchor_ratios) * len(self.anchor_scales)
+
+    @property
+    def padded_size(self) -> tuple[int, int]:
+        """(height, width) of the batched image the backbone sees."""
+        w, h = self.input_size
+        d = self.size_divisible
+        return (math.ceil(h / d) * d, math.ceil(w / d) * d)
+
+    def level_shapes(self) -> list[tuple[int, int]]:
+        """(height, width) of P3..P7: exact strides 8/16/32 on the padded image, then P6 and P7
+        by 3x3 stride-2 convolutions with padding 1 (ceil halving)."""
+        h, w = self.padded_size
+        shapes = [(h // s, w // s) for s in (8, 16, 32)]
+        for _ in range(2):
+            ph, pw = shapes[-1]
+            shapes.append(((ph + 1) // 2, (pw + 1) // 2))
+        return shapes
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON/YAML-able dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"model config: unknown keys {unknown}")
+        return cls(**d)
+
+
+def config_from_params(train: dict[str, Any], vocab_size: int) -> ModelConfig:
+    """The model config from params.yaml's `train` section (keys documented there)."""
+    lang = train.get("language", {})
+    vm = train.get("visuomotor", {})
+    anchors = train.get("anchors", {})
+    loss = train.get("loss", {})
+    default = ModelConfig()
+    return ModelConfig(
+        backbone=train.get("backbone", default.backbone),
+        input_size=tuple(train.get("input_size", default.input_size)),
+        size_divisible=train.get("size_divisible", default.size_divisible),
+        norm=train.get("norm", default.norm),
+        trainable_layers=train.get("trainable_layers", default.trainable_layers),
+        anchor_sizes=tuple(anchors.get("sizes", default.anchor_sizes)),
+        anchor_ratios=tuple(anchors.get("ratios", default.anchor_ratios)),
+        anchor_scales=tuple(anchors.get("scales", default.anchor_scales)),
+        vocab_size=vocab_size,
+        max_tokens=lang.get("max_tokens", default.max_tokens),
+        d_model=lang.get("d_model", default.d_model),
+        heads=lang.get("heads", default.heads),
+        layers=lang.get("layers", default.layers),
+        ff_dim=lang.get("ff_dim", default.ff_dim),
+        dropout=lang.get("dropout", default.dropout),
+        visual_nodes=vm.get("visual_nodes", default.visual_nodes),
+        semantic_nodes=vm.get("semantic_nodes", default.semantic_nodes),
+        hidden=tuple(vm.get("hidden", default.hidden)),
+        fusion=vm.get("fusion", default.fusion),
+        pooled_size=tuple(vm.get("pooled_size", default.pooled_size)),
+        loss_reg=float(loss.get("reg", default.loss_reg)),
+        loss_cls=float(loss.get("cls", default.loss_cls)),
+        loss_vis=float(loss.get("vis", default.loss_vis)),
+    )
+
+
+__all__ = ["ModelConfig", "config_from_params", "BACKBONES", "FUSIONS"]

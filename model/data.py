@@ -1,0 +1,466 @@
+"""The shard dataset: streams data/shards/<split>/part-*.parquet into PyTorch, row group by row group.
+
+    ds = ShardDataset("data/shards", "train", input_size=(248, 136), tokenizer=tok, shuffle=True)
+    loader = DataLoader(ds, batch_size=1, num_workers=2, collate_fn=collate)
+
+Order. One epoch's order is a list of the split's rows fixed by (seed, epoch): without shuffle the
+on-disk order (itself a seeded permutation written by the `shards` stage); with shuffle the row
+groups are permuted and the rows of each window of `shuffle_window` consecutive row groups are
+permuted together. Under torch.distributed rank r takes positions r, r + world, ... of that list
+(no duplicates; ranks differ by at most one sample). Within a rank, the list is cut into chunks of
+`batch_size` and chunk c goes to DataLoader worker c % num_workers: the DataLoader collects batches
+from its workers round-robin, so it delivers exactly the epoch order whatever the number of
+workers, and skip(n) resumes exactly (pass the DataLoader's batch_size). Each worker reads the row
+groups its chunks touch (a few MB, ~1% of the cost of decoding them) and decodes only its rows.
+set_epoch/skip act on the next iteration: use persistent_workers=False (the default), since
+persistent workers keep the copy of the dataset they were started with.
+
+Errors. The constructor checks every file against the manifest (names, sizes, row counts) and
+reads every footer, so a truncated or replaced shard fails there, in the main process, with an
+InputError naming the file; verify='hash' also compares SHA-256 digests (about 1 GB/s). Corrupt
+data pages (the stage writes page checksums) fail in the worker with an InputError naming the
+file and row group, which the DataLoader re-raises in the main process.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import IterableDataset, default_collate, get_worker_info
+
+from model.vocab import PAD_ID, Tokenizer
+from pipeline.common import InputError, rng_for
+
+METADATA_KEY = b"nico_shards"  # = pipeline.shards.METADATA_KEY (not imported: keep model/ light)
+MANIFEST = "manifest.json"
+_COLUMNS = ("sample_id", "sentence", "image", "boxes", "classes", "present", "block_ids", "variant",
+            "target_class", "target_box", "target_cell", "joints", "joints_norm")
+
+
+# ----------------------------------------------------------------------------- files and metadata
+
+
+def read_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
+    """data/shards/manifest.json as a dict."""
+    path = Path(shard_dir) / MANIFEST
+    try:
+        man = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise InputError(path, "file", "missing (has the shards stage run?)") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(path, "file", f"cannot read JSON: {e}") from e
+    for key in ("splits", "files", "excluded"):
+        if key not in man:
+            raise InputError(path, key, "missing key")
+    return man
+
+
+def shard_files(shard_dir: str | os.PathLike, split: str) -> list[Path]:
+    """The split's part-*.parquet files, in name order."""
+    d = Path(shard_dir) / split
+    if not d.is_dir():
+        raise InputError(d, "folder", f"no {split!r} split here (has the shards stage run?)")
+    return sorted(d.glob("part-*.parquet"))
+
+
+def file_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The `nico_shards` schema metadata of one shard (class names, joints, image size, hash)."""
+    path = Path(path)
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowException, OSError) as e:
+        raise InputError(path, "footer", f"not a readable Parquet file (truncated or corrupt?): {e}") from e
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        raise InputError(path, "schema metadata", f"no {METADATA_KEY.decode()!r} entry: not written by pipeline.shards")
+    return json.loads(raw)
+
+
+def shard_metadata(shard_dir: str | os.PathLike, split: str = "train") -> dict[str, Any]:
+    """The metadata of the split's first shard (every shard of a run carries the same)."""
+    files = shard_files(shard_dir, split)
+    if not files:
+        raise InputError(Path(shard_dir) / split, "folder", "no part-*.parquet files")
+    return file_metadata(files[0])
+
+
+def class_names(shard_dir: str | os.PathLike, split: str = "train") -> tuple[str, ...]:
+    """Class index order of the shards."""
+    return tuple(shard_metadata(shard_dir, split)["class_names"])
+
+
+def joint_limits(shard_dir: str | os.PathLike, split: str = "train") -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """(joint names, lower, upper) in radians, in the shards' joint order."""
+    md = shard_metadata(shard_dir, split)
+    return tuple(md["joint_names"]), np.asarray(md["joint_lower"], float), np.asarray(md["joint_upper"], float)
+
+
+def denormalise(joints_norm: Any, lower: Any, upper: Any) -> Any:
+    """Normalised joints ([0, 1] by the limits) back to radians; numpy arrays or tensors."""
+    if isinstance(joints_norm, torch.Tensor):
+        lower = torch.as_tensor(lower, dtype=joints_norm.dtype, device=joints_norm.device)
+        upper = torch.as_tensor(upper, dtype=joints_norm.dtype, device=joints_norm.device)
+    return lower + joints_norm * (upper - lower)
+
+
+def sentences(shard_dir: str | os.PathLike, split: str = "train") -> list[str]:
+    """Every sentence of a split (reads that column only): the vocabulary's source."""
+    out: list[str] = []
+    for f in shard_files(shard_dir, split):
+        try:
+            out += pq.read_table(f, columns=["sentence"]).column(0).to_pylist()
+        except (pa.ArrowException, OSError) as e:
+            raise InputError(f, "sentence column", f"cannot read: {e}") from e
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verify_shards(shard_dir: str | os.PathLike, split: str, hash: bool = False) -> list[tuple[Path, list[int]]]:
+    """Check a split's files against the manifest and read their footers; returns, per file, the
+    row count of each row group. Raises InputError naming the file on any mismatch."""
+    shard_dir = Path(shard_dir)
+    man = read_manifest(shard_dir)
+    listed = man["files"].get(split)
+    if listed is None:
+        raise InputError(shard_dir / MANIFEST, f"files.{split}", "missing")
+    files = shard_files(shard_dir, split)
+    names = [f.name for f in files]
+    if names != [e["name"] for e in listed]:
+        raise InputError(shard_dir / split, "files", f"{names} differ from the manifest's {[e['name'] for e in listed]}")
+    out = []
+    first_md = None
+    for f, entry in zip(files, listed):
+        size = f.stat().st_size
+        if size != entry["bytes"]:
+            raise InputError(f, "size", f"{size} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
+        try:
+            meta = pq.ParquetFile(f).metadata
+        except (pa.ArrowException, OSError) as e:
+            raise InputError(f, "footer", f"not a readable Parquet file (truncated or corrupt?): {e}") from e
+        if meta.num_rows != entry["rows"]:
+            raise InputError(f, "rows", f"{meta.num_rows}, manifest says {entry['rows']}")
+        md = file_metadata(f)
+        if md.get("split") != split:
+            raise InputError(f, "schema metadata", f"split {md.get('split')!r}, expected {split!r}")
+        md = {k: v for k, v in md.items() if k != "split"}
+        if first_md is None:
+            first_md = md
+        elif md != first_md:
+            raise InputError(f, "schema metadata", f"differs from {files[0].name}'s (mixed runs?)")
+        if hash and _sha256(f) != entry["sha256"]:
+            raise InputError(f, "sha256", "differs from the manifest (corrupt?)")
+        out.append((f, [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]))
+    return out
+
+
+# ----------------------------------------------------------------------------- decoding
+
+
+def _reduced_flag(orig: tuple[int, int], size: tuple[int, int]) -> tuple[int, int]:
+    """The largest libjpeg DCT downscale (1/2, 1/4, 1/8) that still gives at least `size`."""
+    import cv2
+
+    for r, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
+        if -(-orig[0] // r) >= size[0] and -(-orig[1] // r) >= size[1]:
+            return flag, r
+    return cv2.IMREAD_COLOR, 1
+
+
+def decode_image(data: Any, orig_size: tuple[int, int], size: tuple[int, int] | None = None) -> np.ndarray:
+    """JPEG bytes -> RGB uint8 array (H, W, 3) at `size` (W, H) (default: the stored size).
+
+    Downscaling starts in libjpeg's DCT (reduced decoding) and ends with area resampling."""
+    import cv2
+
+    size = tuple(orig_size) if size is None else tuple(size)
+    flag, _ = _reduced_flag(orig_size, size)
+    full = flag == cv2.IMREAD_COLOR
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB if full else flag)
+    if img is None:
+        raise ValueError("cv2.imdecode could not decode the JPEG")
+    if full and (img.shape[1], img.shape[0]) != tuple(orig_size):
+        raise ValueError(f"image is {img.shape[1]} x {img.shape[0]}, metadata says {orig_size[0]} x {orig_size[1]}")
+    if (img.shape[1], img.shape[0]) != size:
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    return img if full else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def image_tensor(data: Any, orig_size: tuple[int, int], size: tuple[int, int] | None = None) -> torch.Tensor:
+    """JPEG bytes -> FloatTensor[3, H, W] in [0, 1] at `size` (W, H) (default: the stored size).
+
+    OpenCV decodes (torchvision's decode_jpeg, deprecated in 0.29, was ~0.5 ms faster here)."""
+    chw = torch.from_numpy(decode_image(data, orig_size, size)).permute(2, 0, 1)
+    out = to_float(chw)
+    out._u8 = chw  # kept for collate's transport out of a worker (see Batch)
+    return out
+
+
+def to_float(chw: torch.Tensor) -> torch.Tensor:
+    """uint8 image -> float32 in [0, 1] (x / 255 as float32 x * (1 / 255): the same bits on every path)."""
+    if get_worker_info() is None and torch.get_num_threads() > 1:
+        # Outside a worker torch splits this small op over its intra-op threads, which stall on a
+        # busy machine (measured 15 ms vs 2.5 ms); numpy's single-threaded cast gives equal values.
+        out = np.empty(tuple(chw.shape), np.float32)
+        np.multiply(chw.numpy(), np.float32(1.0 / 255.0), out=out)
+        return torch.from_numpy(out)
+    return chw.to(torch.float32, memory_format=torch.contiguous_format).mul_(1.0 / 255.0)  # 1 thread: fastest
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+class ShardDataset(IterableDataset):
+    """Samples of one split as dicts of tensors (see the module docstring for order and errors)."""
+
+    def __init__(self, shard_dir: str | Path, split: str, input_size: tuple[int, int] | None = None,
+                 tokenizer: Tokenizer | None = None, shuffle: bool = False, seed: int = 0, *,
+                 batch_size: int = 1, shuffle_window: int = 4, rank: int | None = None,
+                 world_size: int | None = None, verify: str = "size"):
+        super().__init__()
+        if verify not in ("size", "hash"):
+            raise ValueError(f"verify must be 'size' or 'hash', not {verify!r}")
+        if batch_size < 1 or shuffle_window < 1:
+            raise ValueError("batch_size and shuffle_window must be >= 1")
+        self.shard_dir, self.split = Path(shard_dir), split
+        files = verify_shards(self.shard_dir, split, hash=verify == "hash")
+        if not files or sum(sum(r) for _, r in files) == 0:
+            raise InputError(self.shard_dir / split, "files", "the split holds no samples")
+        self.files = [f for f, _ in files]
+        self.meta = file_metadata(self.files[0])
+        self.class_names = tuple(self.meta["class_names"])
+        self._class_index = {c: i for i, c in enumerate(self.class_names)}
+        self.joint_names = tuple(self.meta["joint_names"])
+        self.joint_lower = np.asarray(self.meta["joint_lower"], np.float32)
+        self.joint_upper = np.asarray(self.meta["joint_upper"], np.float32)
+        self.image_size = tuple(int(v) for v in self.meta["image_size"])  # stored (W, H)
+        self.input_size = self.image_size if input_size is None else (int(input_size[0]), int(input_size[1]))
+        self.tokenizer, self.shuffle, self.seed = tokenizer, bool(shuffle), int(seed)
+        self.batch_size, self.shuffle_window = int(batch_size), int(shuffle_window)
+        # Row groups as (file index, row group index, first global row, rows).
+        self._groups: list[tuple[int, int, int, int]] = []
+        start = 0
+        for fi, (_, counts) in enumerate(files):
+            for gi, n in enumerate(counts):
+                self._groups.append((fi, gi, start, n))
+                start += n
+        self._n = start
+        self._starts = np.array([g[2] for g in self._groups], np.int64)
+        if world_size is None:  # torch.distributed decides, when it is up
+            dist = torch.distributed
+            if dist.is_available() and dist.is_initialized():
+                rank, world_size = dist.get_rank(), dist.get_world_size()
+            else:
+                world_size = 1
+        self.rank, self.world_size = int(rank or 0), int(world_size)
+        if not 0 <= self.rank < self.world_size:
+            raise ValueError(f"rank {self.rank} outside world size {self.world_size}")
+        self.epoch, self._skip = 0, 0
+        # OpenCV's thread pool does not survive fork: a DataLoader worker forked while the pool
+        # exists hangs in cv2 (seen in cv2.setNumThreads inside workers). Workers decode one image
+        # each anyway, so the pool is shut here, in the main process, before any worker starts.
+        import cv2
+
+        cv2.setNumThreads(1)
+
+    # -- order
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose order the next iteration follows (also clears skip)."""
+        self.epoch, self._skip = int(epoch), 0
+
+    def skip(self, n: int) -> None:
+        """Resume: the next iteration leaves out the first n items of this epoch's order (this rank's)."""
+        if n < 0:
+            raise ValueError("skip count must be >= 0")
+        self._skip = int(n)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self._n, self.world_size))
+
+    def epoch_order(self, epoch: int | None = None) -> np.ndarray:
+        """Global row numbers of the whole split (all ranks) in this epoch's order."""
+        epoch = self.epoch if epoch is None else int(epoch)
+        if not self.shuffle:
+            return np.arange(self._n, dtype=np.int64)
+        rng = rng_for(self.seed, "ShardDataset", self.split, epoch)
+        groups = rng.permutation(len(self._groups))
+        out = []
+        for w in range(0, len(groups), self.shuffle_window):
+            rows = np.concatenate([np.arange(self._groups[g][2], self._groups[g][2] + self._groups[g][3])
+                                   for g in groups[w:w + self.shuffle_window]])
+            out.append(rows[rng.permutation(len(rows))])
+        return np.concatenate(out)
+
+    def rank_order(self) -> np.ndarray:
+        """This rank's rows for the next iteration: its share of the epoch order, after skip."""
+        return self.epoch_order()[self.rank::self.world_size][self._skip:]
+
+    def _worker_rows(self) -> np.ndarray:
+        rows = self.rank_order()
+        info = get_worker_info()
+        if info is None or info.num_workers == 1:
+            return rows
+        chunk = np.arange(len(rows)) // self.batch_size
+        return rows[chunk % info.num_workers == info.id]
+
+    # -- reading
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        handles: dict[int, pq.ParquetFile] = {}
+        for g in self._worker_rows():
+            k = int(np.searchsorted(self._starts, g, side="right") - 1)
+            if k not in cache:
+                cache[k] = self._read_group(k, handles)
+                while len(cache) > self.shuffle_window + 1:
+                    cache.popitem(last=False)
+            yield self._item(cache[k], int(g - self._groups[k][2]), k)
+
+    def _read_group(self, k: int, handles: dict[int, pq.ParquetFile]) -> dict[str, Any]:
+        fi, gi, _, _ = self._groups[k]
+        path = self.files[fi]
+        try:
+            if fi not in handles:
+                # No Arrow thread pools: a DataLoader worker is a fork of a process whose pools
+                # may be mid-use, and Arrow's pools hang after such a fork.
+                handles[fi] = pq.ParquetFile(path, page_checksum_verification=True, pre_buffer=False)
+            t = handles[fi].read_row_group(gi, columns=list(_COLUMNS), use_threads=False)
+        except (pa.ArrowException, OSError) as e:
+            raise InputError(path, f"row group {gi}", f"cannot read (corrupt shard?): {e}") from e
+        cols = {c: t.column(c).to_pylist() for c in _COLUMNS if c != "image"}
+        cols["image"] = t.column("image").combine_chunks()
+        cols["_path"], cols["_gi"] = path, gi
+        return cols
+
+    def _item(self, g: dict[str, Any], i: int, k: int) -> dict[str, Any]:
+        sid = g["sample_id"][i]
+        W, H = self.input_size
+        sx, sy = W / self.image_size[0], H / self.image_size[1]
+        try:
+            image = image_tensor(memoryview(g["image"][i].as_buffer()), self.image_size, self.input_size)
+        except ValueError as e:
+            raise InputError(g["_path"], f"row group {g['_gi']} sample {sid!r} image", str(e)) from e
+        scale = np.array([sx, sy, sx, sy], np.float32)
+        vis = [(b, c) for b, c, p in zip(g["boxes"][i], g["classes"][i], g["present"][i]) if p]
+        boxes = np.array([b for b, _ in vis], np.float32).reshape(-1, 4) * scale
+        labels = [self._class_index[c] for _, c in vis]
+        sentence = g["sentence"][i]
+        item = dict(
+            image=image,
+            boxes=torch.from_numpy(boxes),
+            labels=torch.tensor(labels, dtype=torch.long),
+            joints=torch.tensor(g["joints_norm"][i], dtype=torch.float32),
+            joints_rad=torch.tensor(g["joints"][i], dtype=torch.float32),
+            target_box=torch.from_numpy(np.asarray(g["target_box"][i], np.float32) * scale),
+            target_label=self._class_index[g["target_class"][i]],
+            target_cell=torch.tensor(g["target_cell"][i], dtype=torch.long),
+            sample_id=sid,
+            sentence=sentence,
+            variant=int(g["variant"][i]),
+            n_blocks=len(g["block_ids"][i]),  # every block of the layout, visible or not
+        )
+        if self.tokenizer is not None:
+            item["tokens"] = torch.tensor(self.tokenizer.encode(sentence), dtype=torch.long)
+        return item
+
+
+_INLINE_MAX = 1 << 16  # bytes: smaller tensors travel inside the pickle, not through shared memory
+
+
+class _Inline(NamedTuple):
+    dtype: str
+    shape: tuple[int, ...]
+    data: bytes
+
+
+def _pack(v: Any) -> Any:
+    if isinstance(v, torch.Tensor) and v.device.type == "cpu" and v.numel() * v.element_size() <= _INLINE_MAX \
+            and v.dtype in (torch.float32, torch.int64, torch.bool, torch.uint8):
+        a = v.detach().contiguous().numpy()
+        return _Inline(a.dtype.str, tuple(a.shape), a.tobytes())
+    if isinstance(v, list):
+        return [_pack(x) for x in v]
+    return v
+
+
+def _unpack(v: Any) -> Any:
+    if isinstance(v, _Inline):
+        return torch.from_numpy(np.frombuffer(bytearray(v.data), dtype=np.dtype(v.dtype)).reshape(v.shape))
+    if isinstance(v, list):
+        return [_unpack(x) for x in v]
+    return v
+
+
+class _U8Image(NamedTuple):
+    u8: torch.Tensor
+
+
+def _rebuild_batch(packed: dict[str, Any]) -> "Batch":
+    return Batch({k: (to_float(_unpack(v.u8)) if isinstance(v, _U8Image) else _unpack(v)) for k, v in packed.items()})
+
+
+class Batch(dict):
+    """collate's result: a plain dict, except that it pickles its small tensors inline.
+
+    A DataLoader worker otherwise hands every tensor over through its own shared-memory
+    segment and file descriptor; with a dozen small tensors per sample that costs more than
+    decoding the image (measured: ~230 vs ~700 items/s for one tensor). The images go through
+    shared memory as the uint8 pixels they were made from and become floats again on arrival
+    (bit-identical): a quarter of the bytes, measured ~230 vs ~120 images/s at 990 x 540."""
+
+    _image_u8: torch.Tensor | None = None
+    _image_float: torch.Tensor | None = None
+
+    def __reduce__(self) -> tuple[Any, tuple[dict[str, Any]]]:
+        packed = {k: _pack(v) for k, v in self.items()}
+        if self._image_u8 is not None and self.get("image") is self._image_float:
+            packed["image"] = _U8Image(_pack(self._image_u8))
+        return _rebuild_batch, (packed,)
+
+
+def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """A list of items -> a batch: tensors stacked, tokens padded with PAD_ID plus token_mask
+    (True = real token), boxes and labels as lists (a count per image), strings as lists."""
+    if not batch:
+        raise ValueError("empty batch")
+    out = Batch()
+    if len(batch) == 1:  # the paper's batch 1: a view, no copy
+        out["image"] = batch[0]["image"].unsqueeze(0)
+    else:
+        out["image"] = torch.stack([b["image"] for b in batch])
+    u8 = [getattr(b["image"], "_u8", None) for b in batch]
+    if get_worker_info() is not None and all(u is not None for u in u8):
+        out._image_u8 = u8[0].unsqueeze(0) if len(u8) == 1 else torch.stack(u8)
+        out._image_float = out["image"]
+    for key in ("joints", "joints_rad", "target_box", "target_cell"):
+        out[key] = default_collate([b[key] for b in batch])
+    for key in ("target_label", "n_blocks", "variant"):
+        out[key] = torch.tensor([b[key] for b in batch], dtype=torch.long)
+    for key in ("boxes", "labels", "sample_id", "sentence"):
+        out[key] = [b[key] for b in batch]
+    if "tokens" in batch[0]:
+        seqs = [b["tokens"] for b in batch]
+        L = max(1, max(len(s) for s in seqs))
+        tokens = torch.full((len(seqs), L), PAD_ID, dtype=torch.long)
+        mask = torch.zeros((len(seqs), L), dtype=torch.bool)
+        for j, s in enumerate(seqs):
+            tokens[j, :len(s)] = s
+            mask[j, :len(s)] = True
+        out["tokens"] = tokens
+        out["token_mask"] = mask
+    return out

@@ -1,0 +1,50 @@
+"""The language encoder: token ids -> one vector per token, by a Transformer encoder."""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class LanguageEncoder(nn.Module):
+    """Token + learned position embeddings through `torch.nn.TransformerEncoder`.
+
+    Input ids are padded with 0 to at most `max_tokens`; `mask` is True at real tokens. The
+    output is `[B, max_tokens, d_model]`, zero at padding positions, so that the visuomotor
+    head's dense layer always sees the same width whatever the sentence length.
+    """
+
+    def __init__(self, vocab_size: int, max_tokens: int, d_model: int = 128, heads: int = 4,
+                 layers: int = 2, ff_dim: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.max_tokens = max_tokens
+        self.d_model = d_model
+        self.embed = nn.Embedding(vocab_size, d_model, padding_idx=0)
+        self.position = nn.Embedding(max_tokens, d_model)
+        layer = nn.TransformerEncoderLayer(d_model, heads, ff_dim, dropout, batch_first=True)
+        # enable_nested_tensor=False: the padded output shape must not depend on the batch.
+        self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+
+    def pad(self, tokens: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Right-pad ids and mask to max_tokens; a longer sentence is an error, not truncated."""
+        if tokens.dim() != 2 or tokens.shape != mask.shape:
+            raise ValueError(f"tokens {tuple(tokens.shape)} and mask {tuple(mask.shape)}: expected equal [B, L]")
+        lengths = mask.sum(1)
+        if (lengths == 0).any():
+            raise ValueError("a sentence has no tokens")
+        if int(lengths.max()) > self.max_tokens:
+            raise ValueError(f"a sentence has {int(lengths.max())} tokens; the model takes at most "
+                             f"max_tokens={self.max_tokens}")
+        tokens, mask = tokens[:, : self.max_tokens], mask[:, : self.max_tokens]
+        extra = self.max_tokens - tokens.shape[1]
+        if extra:
+            tokens = nn.functional.pad(tokens, (0, extra), value=0)
+            mask = nn.functional.pad(mask, (0, extra), value=False)
+        return tokens, mask
+
+    def forward(self, tokens: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """(encoding [B, max_tokens, d_model] zeroed at padding, padded mask [B, max_tokens])."""
+        tokens, mask = self.pad(tokens, mask.bool())
+        pos = torch.arange(self.max_tokens, device=tokens.device)
+        x = self.embed(tokens) + self.position(pos)[None]
+        x = self.encoder(x, src_key_padding_mask=~mask)
+        return x * mask[..., None], mask

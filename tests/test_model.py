@@ -1,0 +1,199 @@
+"""The visuomotor network: shapes, task switches, language padding, config and checkpoints."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torchvision
+
+from model.checkpoint import encode, load, save_model
+from model.config import ModelConfig, config_from_params
+from model.network import LossWeights, build_backbone, build_model
+from model.vocab import Tokenizer
+from pipeline.blocks import CLASS_NAMES
+from pipeline.common import InputError
+
+SIZE = (248, 136)  # (W, H): tiny, so the tests stay fast on two shared cores
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One intra-op thread: on shared cores OpenMP's spinning threads slow steps down ~10x."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny(**kw) -> ModelConfig:
+    base = dict(backbone="resnet18", input_size=SIZE, vocab_size=12, max_tokens=8, d_model=16, heads=2,
+                layers=1, ff_dim=32, dropout=0.0, hidden=(32, 32))
+    return ModelConfig(**{**base, **kw})
+
+
+def batch(n: int = 2, size: tuple[int, int] = SIZE, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    w, h = size
+    images = torch.rand(n, 3, h, w, generator=g)
+    tokens = torch.tensor([[2, 3, 4, 0, 0], [5, 6, 7, 8, 9]][:n])
+    targets = [{"boxes": torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]]),
+                "labels": torch.tensor([1, 9])} for _ in range(n)]
+    targets[-1] = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.long)}  # no visible block
+    joints = torch.rand(n, 6, generator=g)
+    return images, tokens, tokens != 0, targets, joints
+
+
+@pytest.mark.parametrize("backbone", ["resnet18", "mobilenet_v3_large"])
+def test_output_shapes(backbone):
+    torch.manual_seed(0)
+    cfg = tiny(backbone=backbone)
+    model = build_model(cfg)
+    images, tokens, mask, targets, joints = batch()
+    # The analytic pyramid shapes (they size the dense layer) are the backbone's real ones.
+    features = model.backbone(model.transform(list(images))[0].tensors)
+    assert [tuple(f.shape[-2:]) for f in features.values()] == cfg.level_shapes()
+    assert all(f.shape[1] == 256 for f in features.values())
+    assert model.anchor_generator.num_anchors_per_location() == [9] * 5
+
+    model.train()
+    losses, pred = model(images, tokens, mask, targets, joints)
+    assert set(losses) == {"reg", "cls", "vis", "total"}
+    assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values())
+    assert torch.allclose(losses["total"], losses["reg"] + losses["cls"] + losses["vis"])
+    assert pred.shape == (2, 6)
+
+    model.eval()
+    with torch.no_grad():
+        detections, pred = model(images, tokens, mask)
+    assert pred.shape == (2, 6) and ((pred > 0) & (pred < 1)).all()
+    assert len(detections) == 2
+    for det in detections:
+        assert det["boxes"].shape[1] == 4 and det["scores"].shape == det["labels"].shape
+        assert det["boxes"].shape[0] == det["scores"].shape[0] <= cfg.detections_per_img
+    with torch.no_grad():
+        detections, pred = model(images)  # detection only: no sentence, no joints
+    assert pred is None and len(detections) == 2
+
+
+def test_detections_come_back_in_input_pixels():
+    """Images of another size are resized to the model's input size and the detections mapped
+    back; a low score threshold makes some appear."""
+    torch.manual_seed(0)
+    model = build_model(tiny(score_thresh=0.0, detections_per_img=50)).eval()
+    images = torch.rand(1, 3, 272, 496)  # twice the input size
+    with torch.no_grad():
+        det, pred = model(images, torch.tensor([[2, 3]]))
+    boxes = det[0]["boxes"]
+    assert boxes.shape == (50, 4) and pred.shape == (1, 6)
+    assert boxes[:, 2].max() <= 496 and boxes[:, 3].max() <= 272 and boxes[:, 2].max() > 248
+
+
+HEADS = {
+    "reg": lambda m: [m.head.regression_head],
+    "cls": lambda m: [m.head.classification_head],
+    "vis": lambda m: [m.visuomotor, m.language],
+}
+
+
+@pytest.mark.parametrize("off", ["reg", "cls", "vis"])
+def test_zero_weight_turns_a_task_off(off):
+    torch.manual_seed(0)
+    weights = {"loss_reg": 1.0, "loss_cls": 1.0, "loss_vis": 1.0, f"loss_{off}": 0.0}
+    model = build_model(tiny(**weights)).train()
+    images, tokens, mask, targets, joints = batch()
+    # The bounded box must hit an anchor so that the regression loss is non-zero.
+    losses, _ = model(images, tokens, mask, targets, joints)
+    assert off not in losses and set(losses) == {"reg", "cls", "vis", "total"} - {off}
+    losses["total"].backward()
+    for name, parts in HEADS.items():
+        params = [p for part in parts(model) for p in part.parameters()]
+        if name == off:
+            assert all(not p.requires_grad and p.grad is None for p in params), name
+        else:
+            assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), name
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone.parameters())
+
+
+def test_all_weights_zero_is_an_error():
+    with pytest.raises(ValueError, match="all loss weights"):
+        build_model(tiny(loss_reg=0.0, loss_cls=0.0, loss_vis=0.0))
+    model = build_model(tiny())
+    with pytest.raises(ValueError, match=">= 0"):
+        model.set_loss_weights(LossWeights(reg=-1.0))
+
+
+def test_padding_does_not_change_the_joints():
+    torch.manual_seed(0)
+    model = build_model(tiny()).eval()
+    images = torch.rand(1, 3, SIZE[1], SIZE[0])
+    short = torch.tensor([[4, 5, 6]])
+    padded = torch.tensor([[4, 5, 6, 0, 0]])
+    other = torch.tensor([[4, 5, 7]])
+    with torch.no_grad():
+        a = model(images, short)[1]
+        b = model(images, padded)[1]
+        c = model(images, other)[1]
+    assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(a, c, atol=1e-7)  # the sentence matters
+    with pytest.raises(ValueError, match="max_tokens"):
+        model(images, torch.arange(1, 11)[None])
+
+
+def test_pooled_fusion_is_smaller_and_trains():
+    torch.manual_seed(0)
+    paper, pooled = build_model(tiny()), build_model(tiny(fusion="pooled", pooled_size=(3, 4)))
+    assert pooled.visuomotor.in_features < paper.visuomotor.in_features
+    assert pooled.visuomotor.in_features == (4 * 3 * 4 + 2 * 2) * 9 * 4 + 8 * 4  # P7 (2x2) is kept
+    losses, pred = pooled.train()(*batch())
+    losses["total"].backward()
+    assert pred.shape == (2, 6) and pooled.visuomotor.mlp[0].weight.grad is not None
+
+
+def test_config_round_trip_and_errors():
+    cfg = tiny(fusion="pooled")
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown keys"):
+        ModelConfig.from_dict({**cfg.to_dict(), "lerning_rate": 1})
+    with pytest.raises(ValueError, match="backbone"):
+        tiny(backbone="vgg16")
+    with pytest.raises(ValueError, match="size_divisible"):
+        tiny(size_divisible=20)
+    train = {"backbone": "resnet50", "input_size": [990, 540], "loss": {"reg": 0, "cls": 1, "vis": 1},
+             "anchors": {"sizes": [30, 53, 90, 100, 150], "ratios": [0.5, 1, 1.5], "scales": [1, 1.26, 1.587]},
+             "visuomotor": {"fusion": "pooled"}}
+    c = config_from_params(train, vocab_size=40)
+    assert (c.backbone, c.input_size, c.loss_reg, c.vocab_size, c.fusion) == ("resnet50", (990, 540), 0.0, 40, "pooled")
+    assert c.class_names == CLASS_NAMES
+    # The paper's 990 x 540 pyramid: padded to 992 x 544.
+    assert c.level_shapes() == [(68, 124), (34, 62), (17, 31), (9, 16), (5, 8)]
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    tok = Tokenizer.build(["pick up the red cube", "the blue pyramid"])
+    cfg = tiny(vocab_size=len(tok))
+    model = build_model(cfg).eval()
+    save_model(tmp_path / "model.pt", model, cfg, tok, step=7)
+    loaded = load(tmp_path)  # a folder holding model.pt
+    assert loaded.tokenizer == tok and loaded.class_names == CLASS_NAMES and loaded.step == 7
+    assert loaded.config == cfg and not loaded.training
+    tokens, mask = encode(loaded.tokenizer, ["the red cube", "pick up the blue pyramid now"])
+    assert tokens[1, -1] == 1  # "now" is unknown
+    images = torch.rand(2, 3, SIZE[1], SIZE[0])
+    with torch.no_grad():
+        assert torch.equal(model(images, tokens, mask)[1], loaded(images, tokens, mask)[1])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.pt"):
+        load(tmp_path / "bad.pt")
+
+
+def test_pretrained_backbone_weights(tmp_path):
+    torch.manual_seed(1)
+    ref = torchvision.models.resnet18(weights=None)
+    torch.save(ref.state_dict(), tmp_path / "r18.pth")
+    bb = build_backbone("resnet18", pretrained=tmp_path / "r18.pth")
+    assert torch.equal(bb.body.conv1.weight, ref.conv1.weight)
+    assert isinstance(bb.body.bn1, torchvision.ops.FrozenBatchNorm2d)  # auto: frozen with weights
+    assert isinstance(build_backbone("resnet18").body.bn1, torch.nn.BatchNorm2d)  # trainable without
+    torch.save(torchvision.models.resnet34(weights=None).state_dict(), tmp_path / "r34.pth")
+    with pytest.raises(InputError, match="r34.pth"):
+        build_backbone("resnet18", pretrained=tmp_path / "r34.pth")

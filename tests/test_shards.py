@@ -1,0 +1,340 @@
+"""The `shards` stage on small fixture inputs: joins, exclusions, schema, manifest, determinism."""
+from __future__ import annotations
+
+import dataclasses
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.noise import NoiseRanges
+
+from pipeline import blocks, nico_arm
+from pipeline.common import InputError, rng_for
+from pipeline import shards
+
+IMG_W, IMG_H = 990, 540
+BGS = ["bg00", "bg01", "bg02"]
+VAL = ["bg02"]
+UNREACHABLE = (7, 0, 0)  # the fixture grid's one unreachable cell
+
+
+def fixture_params(**shards_over: Any) -> dict[str, Any]:
+    sec = dict(rows_per_file=10, row_group_size=4, shuffle=True, min_target_visible=0.0, compression="zstd")
+    sec.update(shards_over)
+    return {"seed": 7, "subset": 0, "backgrounds": {"ids": list(BGS), "val": list(VAL)},
+            "ik": {"target": "grid"}, "shards": sec}
+
+
+def _layouts() -> pd.DataFrame:
+    """6 layouts, 2-4 blocks; layout 3 stacks block 1 on block 0; layout 5's target cell is unreachable."""
+    rows = []
+    spec = {
+        0: [("cube", "red", 1, 1, 0), ("prism", "blue", 4, 2, 0)],
+        1: [("cube", "green", 2, 5, 0), ("cube", "yellow", 5, 5, 0), ("prism", "white", 3, 3, 0)],
+        2: [("cube", "gray", 6, 6, 0), ("cube", "cyan", 0, 7, 0)],
+        3: [("cube", "magenta", 3, 1, 0), ("cube", "red", 3, 1, 1), ("prism", "green", 6, 2, 0), ("cube", "blue", 1, 6, 0)],
+        4: [("prism", "yellow", 2, 2, 0), ("cube", "white", 5, 0, 0)],
+        5: [("cube", "blue", *UNREACHABLE), ("cube", "gray", 2, 4, 0)],
+    }
+    for lid, bl in spec.items():
+        for bid, (shape, color, x, y, z) in enumerate(bl):
+            rows.append(dict(layout_id=lid, block_id=bid, shape=shape, color=color, x=x, y=y, z=z))
+    return pd.DataFrame(rows)
+
+
+def _box_of(x: int, y: int, z: int) -> list[float]:
+    """A made-up but consistent box per cell (the stage never projects, it only checks)."""
+    x1, y1 = 100 + 95 * x, 60 + 50 * y - 20 * z
+    return [float(x1), float(y1), float(x1 + 60), float(y1 + 45)]
+
+
+def _jpeg(rng: np.random.Generator, boxes: list, colours: list) -> bytes:
+    img = cv2.GaussianBlur(rng.integers(60, 200, (IMG_H // 8, IMG_W // 8, 3), dtype=np.uint8), (3, 3), 0)
+    img = cv2.resize(img, (IMG_W, IMG_H), interpolation=cv2.INTER_CUBIC)
+    for b, c in zip(boxes, colours):
+        if b is not None:
+            cv2.rectangle(img, (int(b[0]), int(b[1])), (int(b[2]), int(b[3])), c, -1)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return buf.tobytes()
+
+
+def make_inputs(root: Path, variants: int = 2, flag_style: str = "null", hidden_target: str | None = "L3_bg00_v1",
+                step_kind: str = "letters") -> dict[str, Path]:
+    """Fixture data/etr, data/renders, data/ik under `root` in the stage's contracts.
+
+    flag_style: how the renderer marks a hidden block: 'null' (box null), 'flag' (a `present`
+    list, placeholder box), 'both'. In layout 3 block 0 sits under block 1: hidden in every
+    sample; `hidden_target` is the sample whose target is block 0 (excluded as not visible).
+    """
+    etr, rdir, ik = root / "etr", root / "renders", root / "ik"
+    for d in (etr, rdir, ik):
+        d.mkdir(parents=True, exist_ok=True)
+    lay = _layouts()
+    lay.to_parquet(etr / "layouts.parquet", index=False)
+    samples = []
+    for lid in sorted(lay["layout_id"].unique()):
+        nb = int((lay["layout_id"] == lid).sum())
+        for bg in BGS:
+            for v in range(variants):
+                sid = f"L{lid}_{bg}_v{v}"
+                tgt = 0 if sid == hidden_target else int(rng_for(1, sid).integers(1 if lid == 3 else 0, nb))
+                if lid == 5:
+                    tgt = 0
+                row = lay[(lay["layout_id"] == lid) & (lay["block_id"] == tgt)].iloc[0]
+                samples.append(dict(sample_id=sid, layout_id=int(lid), background_id=bg, variant=v,
+                                    split="val" if bg in VAL else "train", target_block_id=tgt,
+                                    sentence=f"Pick the {row.color} {'box' if row.shape == 'cube' else 'pyramid'}"))
+    sdf = pd.DataFrame(samples)
+    # A canonical order that interleaves backgrounds (as the etr stage's does).
+    sdf = sdf.iloc[rng_for(1, "canon").permutation(len(sdf))].reset_index(drop=True)
+    sdf.to_parquet(etr / "samples.parquet", index=False)
+    for bg in BGS:
+        rows = []
+        for s in sdf[sdf["background_id"] == bg].itertuples(index=False):
+            bl = lay[lay["layout_id"] == s.layout_id].sort_values("block_id")
+            boxes, present, visible, classes, colours = [], [], [], [], []
+            for b in bl.itertuples(index=False):
+                hidden = s.layout_id == 3 and b.block_id == 0
+                box = _box_of(b.x, b.y, b.z)
+                boxes.append(None if hidden and flag_style in ("null", "both") else
+                             ([0.0, 0.0, 0.0, 0.0] if hidden else box))
+                present.append(not hidden)
+                visible.append(0.0 if hidden else 0.5 + 0.1 * b.block_id)
+                classes.append(blocks.class_name(b.shape, b.color))
+                colours.append(tuple(int(255 * c) for c in blocks.COLOUR_RGB[b.color][::-1]))
+            row = dict(sample_id=s.sample_id, image=_jpeg(rng_for(1, s.sample_id), boxes, colours),
+                       boxes=boxes, classes=classes, block_ids=list(bl["block_id"]), visible=visible,
+                       target_block_id=s.target_block_id)
+            if flag_style in ("flag", "both"):
+                row["present"] = present
+            rows.append(row)
+        pq.write_table(pa.Table.from_pylist(rows), rdir / f"{bg}.parquet", row_group_size=5)
+    lo, hi = np.array(nico_arm.JOINT_LOWER), np.array(nico_arm.JOINT_UPPER)
+    grid = []
+    steps = ["A", "B", "C", "D"] if step_kind == "letters" else [0, 1, 2, 3]
+    for x in range(8):
+        for y in range(8):
+            for z in range(8):
+                for k, st in enumerate(steps):
+                    qn = np.clip(np.array([x, y, z, k, x + y, 7 - z]) / 16.0 + 0.1, 0, 1)
+                    q = lo + qn * (hi - lo)
+                    bad = (x, y, z) == UNREACHABLE
+                    grid.append(dict(x=x, y=y, z=z, step=st, q=q.tolist(), q_norm=qn.tolist(),
+                                     error_m=0.02 if bad else 0.0003, reachable=not bad))
+    pd.DataFrame(grid).to_parquet(ik / "grid.parquet", index=False)
+    return {"etr": etr, "renders": rdir, "ik": ik, "out": root / "shards"}
+
+
+def run_stage(dirs: dict[str, Path], params: dict[str, Any]) -> dict[str, Any]:
+    return shards.run(params, etr_dir=dirs["etr"], renders_dir=dirs["renders"], ik_dir=dirs["ik"], out_dir=dirs["out"])
+
+
+def read_split(out: Path, split: str) -> pd.DataFrame:
+    files = sorted((out / split).glob("part-*.parquet"))
+    return pd.concat([pq.read_table(f).to_pandas() for f in files], ignore_index=True)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Path], dict[str, Any]]:
+    dirs = make_inputs(tmp_path_factory.mktemp("shards"))
+    return dirs, run_stage(dirs, fixture_params())
+
+
+def test_split_counts_and_exclusions(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
+    dirs, man = built
+    samples = pd.read_parquet(dirs["etr"] / "samples.parquet")
+    excluded = {e["sample_id"]: e["reason"] for e in man["excluded"]}
+    # Layout 5 targets the unreachable cell in all its 6 samples; one sample's target is hidden.
+    assert sum("unreachable" in r for r in excluded.values()) == 6
+    assert all("(7, 0, 0)" in r for sid, r in excluded.items() if sid.startswith("L5_"))
+    assert "not visible" in excluded["L3_bg00_v1"]
+    assert len(excluded) == 7
+    kept = samples[~samples["sample_id"].isin(excluded)]
+    for split in ("train", "val"):
+        df = read_split(dirs["out"], split)
+        assert man["splits"][split] == len(df) == int((kept["split"] == split).sum())
+        assert set(df["sample_id"]) == set(kept[kept["split"] == split]["sample_id"])
+        assert set(df["background_id"]) <= (set(VAL) if split == "val" else set(BGS) - set(VAL))
+    assert sum(man["per_variant"]["train"].values()) == man["splits"]["train"]
+    assert sum(man["per_cell"]["val"].values()) == man["splits"]["val"]
+    assert sum(man["per_class"]["train"].values()) == man["splits"]["train"]
+    # Files: rows per file and row-group size from params.
+    for split in ("train", "val"):
+        for e in man["files"][split]:
+            md = pq.ParquetFile(dirs["out"] / split / e["name"]).metadata
+            assert md.num_rows == e["rows"] <= 10
+            assert all(md.row_group(i).num_rows <= 4 for i in range(md.num_row_groups))
+    assert [e["rows"] for e in man["files"]["train"]] == [10, 9]  # 24 train - 4 unreachable - 1 hidden
+
+
+def test_row_contents_match_inputs(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
+    dirs, _ = built
+    df = read_split(dirs["out"], "train").set_index("sample_id")
+    lay = _layouts().set_index(["layout_id", "block_id"])
+    grid = pd.read_parquet(dirs["ik"] / "grid.parquet")
+    grid = grid[grid["step"] == "D"].set_index(["x", "y", "z"])
+    renders = pd.concat([pd.read_parquet(dirs["renders"] / f"{bg}.parquet") for bg in BGS]).set_index("sample_id")
+    for sid, r in df.iterrows():
+        b = lay.loc[(r.layout_id, r.target_block_id)]
+        cell = (int(b["x"]), int(b["y"]), int(b["z"]))
+        assert r.target_class == blocks.class_name(b["shape"], b["color"])
+        assert tuple(r.target_cell) == cell
+        g = grid.loc[cell]
+        np.testing.assert_allclose(r.joints, g.q, atol=1e-6)
+        np.testing.assert_allclose(r.joints_norm, g.q_norm, atol=1e-6)
+        np.testing.assert_allclose(r.target_box, _box_of(*cell))
+        src = renders.loc[sid]
+        assert r.image == src.image  # JPEG bytes passed through untouched
+        assert list(r.classes) == list(src.classes) and list(r.block_ids) == list(src.block_ids)
+        hidden = [i for i, p in enumerate(r.present) if not p]
+        assert all(r.boxes[i] is None for i in hidden)
+        assert hidden == ([0] if r.layout_id == 3 else [])
+
+
+def test_schema_metadata(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
+    dirs, man = built
+    f = dirs["out"] / "val" / man["files"]["val"][0]["name"]
+    md = json.loads(pq.read_schema(f).metadata[shards.METADATA_KEY])
+    assert md["class_names"] == list(blocks.CLASS_NAMES)
+    assert md["joint_names"] == list(nico_arm.JOINT_NAMES)
+    assert md["joint_lower"] == list(nico_arm.JOINT_LOWER) and md["joint_upper"] == list(nico_arm.JOINT_UPPER)
+    assert md["image_size"] == [IMG_W, IMG_H]
+    assert md["params_hash"] == shards.params_hash(fixture_params()) == man["params_hash"]
+    assert md["split"] == "val"
+    assert shards.params_hash(fixture_params(row_group_size=5)) != md["params_hash"]
+
+
+def test_deterministic_and_order(built: tuple[dict[str, Path], dict[str, Any]], tmp_path: Path) -> None:
+    dirs, man = built
+    again = dict(dirs, out=tmp_path / "again")
+    man2 = run_stage(again, fixture_params())
+    assert man2 == man  # includes every file's SHA-256
+    plain = dict(dirs, out=tmp_path / "plain")
+    run_stage(plain, fixture_params(shuffle=False))
+    canon = pd.read_parquet(dirs["etr"] / "samples.parquet")["sample_id"].tolist()
+    ids = read_split(plain["out"], "train")["sample_id"].tolist()
+    assert ids == [s for s in canon if s in set(ids)]  # canonical order when not shuffled
+    assert read_split(dirs["out"], "train")["sample_id"].tolist() != ids
+
+
+@pytest.mark.parametrize("flag_style", ["flag", "both"])
+def test_present_flag_styles(tmp_path: Path, flag_style: str) -> None:
+    dirs = make_inputs(tmp_path, variants=1, flag_style=flag_style, hidden_target="L3_bg01_v0", step_kind="numbers")
+    man = run_stage(dirs, fixture_params())
+    assert any(e["sample_id"] == "L3_bg01_v0" and "not visible" in e["reason"] for e in man["excluded"])
+    df = read_split(dirs["out"], "train")
+    l3 = df[df["layout_id"] == 3]
+    assert len(l3) and all(r.boxes[0] is None and not r.present[0] for r in l3.itertuples())
+
+
+def _rewrite(path: Path, fn) -> None:
+    t = pq.read_table(path).to_pylist()
+    fn(t)
+    pq.write_table(pa.Table.from_pylist(t), path)
+
+
+def test_bad_inputs_name_file_and_item(tmp_path: Path) -> None:
+    dirs = make_inputs(tmp_path, variants=1)
+    bg0 = dirs["renders"] / "bg00.parquet"
+    original = bg0.read_bytes()
+
+    def expect(fn, *words: str) -> None:
+        _rewrite(bg0, fn)
+        with pytest.raises(InputError) as e:
+            run_stage(dirs, fixture_params())
+        msg = str(e.value)
+        assert "bg00.parquet" in msg, msg
+        for w in words:
+            assert w in msg, msg
+        bg0.write_bytes(original)
+
+    def zero_visible(t):  # a box but visible 0 and no flag: the box would be invented
+        t[0]["visible"][0] = 0.0
+
+    def wrong_class(t):
+        t[0]["classes"][0] = "cube_purple"
+
+    def outside(t):
+        t[0]["boxes"][0] = [900.0, 10.0, 1200.0, 40.0]
+
+    def missing_sample(t):
+        del t[0]
+
+    def bad_jpeg(t):
+        t[0]["image"] = b"not a jpeg"
+
+    def wrong_target(t):
+        t[0]["target_block_id"] = 99
+
+    def ragged(t):
+        t[0]["visible"] = t[0]["visible"][:-1]
+
+    expect(zero_visible, "visible fraction 0")
+    expect(wrong_class, "cube_purple")
+    expect(outside, "outside")
+    expect(missing_sample, "not rendered")
+    expect(bad_jpeg, "JPEG")
+    expect(wrong_target, "target_block_id")
+    expect(ragged, "lengths")
+    assert not dirs["out"].exists()  # nothing half-written
+
+
+def test_missing_render_file_and_grid_errors(tmp_path: Path) -> None:
+    dirs = make_inputs(tmp_path, variants=1)
+    (dirs["renders"] / "bg01.parquet").rename(dirs["renders"] / "x.parquet")
+    with pytest.raises(InputError, match="bg01.parquet: file: missing"):
+        run_stage(dirs, fixture_params())
+    (dirs["renders"] / "x.parquet").rename(dirs["renders"] / "bg01.parquet")
+    grid = pd.read_parquet(dirs["ik"] / "grid.parquet")
+    grid.at[int(grid.index[grid["step"] == "D"][0]), "q_norm"] = [0.0] * 6  # no longer (q - lower) / (upper - lower)
+    grid.to_parquet(dirs["ik"] / "grid.parquet", index=False)
+    with pytest.raises(InputError, match="grid.parquet: cell .* q_norm"):
+        run_stage(dirs, fixture_params())
+    grid = grid[grid["step"] != "D"]
+    grid.to_parquet(dirs["ik"] / "grid.parquet", index=False)
+    with pytest.raises(InputError, match="final 'D'"):
+        run_stage(dirs, fixture_params())
+
+
+def test_actual_labels_and_min_visible(tmp_path: Path) -> None:
+    dirs = make_inputs(tmp_path, variants=1)
+    samples = pd.read_parquet(dirs["etr"] / "samples.parquet")
+    lo, hi = np.array(nico_arm.JOINT_LOWER), np.array(nico_arm.JOINT_UPPER)
+    rows = []
+    for i, sid in enumerate(samples["sample_id"]):
+        for step in range(4):
+            qn = np.full(6, (i % 10) / 10 + 0.05)
+            rows.append(dict(sample_id=sid, step=step, q=(lo + qn * (hi - lo)).tolist(), q_norm=qn.tolist(),
+                             error_m=0.0002 if i else 0.01, reachable=i != 0))
+    pd.DataFrame(rows).to_parquet(dirs["ik"] / "actual.parquet", index=False)
+    params = fixture_params(min_target_visible=0.55)
+    params["ik"]["target"] = "actual"
+    # labels solved for other noise than the renders were drawn with are refused
+    solved = dataclasses.asdict(NoiseRanges())
+    (dirs["ik"] / "summary.json").write_text(json.dumps({"actual": {"noise": {**solved, "scale": 0.2}}}))
+    with pytest.raises(InputError, match="render.noise"):
+        run_stage(dirs, params)
+    (dirs["ik"] / "summary.json").write_text(json.dumps({"actual": {"noise": solved}}))
+    man = run_stage(dirs, params)
+    reasons = {e["sample_id"]: e["reason"] for e in man["excluded"]}
+    first = samples["sample_id"].iloc[0]
+    # Fixture targets have visible 0.5 + 0.1 * block_id: block 0 targets fall below 0.55.
+    assert all(("< shards.min_target_visible" in r) or ("unreachable" in r and s == first) or "not visible" in r
+               for s, r in reasons.items())
+    kept = pd.concat([read_split(dirs["out"], s) for s in ("train", "val")])
+    assert (kept["target_block_id"] > 0).all() and first not in set(kept["sample_id"])
+    # The unreachable grid cell does not matter with actual labels.
+    assert not any("unreachable" in r for s, r in reasons.items() if s.startswith("L5_"))
+    params["ik"]["target"] = "nearest"
+    with pytest.raises(InputError, match="ik.target"):
+        run_stage(dirs, params)
