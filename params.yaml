@@ -131,7 +131,7 @@ train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 3
   plateau_every: 1000    # check the mean primary MSE (total loss when vis is off) every this many iterations
   plateau_patience: 2    # reduce the lr after this many checks without improvement
   plateau_factor: 0.1
-  checkpoint_every: 1000 # resume state (checkpoints/train/state.pt) every this many iterations
+  checkpoint_every: 1000 # resume state (data/train/state.pt) every this many iterations
   log_every: 100         # dvclive points: mean of each loss over this many iterations
   workers: 2             # DataLoader processes per training process
   worker_start: spawn    # spawn|forkserver|fork: forked workers can deadlock on thread pools the parent started
@@ -152,3 +152,14 @@ train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 3
     hidden: [900, 900]   # sigmoid dense layers before the 6 sigmoid joints
     fusion: paper        # paper: every anchor's nodes (~365M weights in the first dense layer at 990 x 540); pooled: cheaper
     pooled_size: [9, 16] # [height, width] each FPN level is pooled to, for fusion: pooled
+
+evaluate:                # the validation set through the trained model -> reports/ (metrics.json, index.html)
+  batch_size: 4          # validation images per forward pass
+  workers: 0             # DataLoader processes
+  device: auto           # auto: cuda when available, else cpu; or cpu / cuda:N
+  iou_threshold: 0.5     # PASCAL VOC: a detection is a hit at IoU >= this with a same-class box
+  score_threshold: 0.05  # detections below this score are left out of the mAP (keras-retinanet's evaluation)
+  max_detections: 100    # per image, the highest-scoring ones (keras-retinanet's evaluation)
+  reach_radius: 0.5      # simulated reach succeeds within this many block edges of the target's centre
+  examples: 8            # validation images drawn in the report (seeded choice)
+  example_score: 0.3     # detections drawn on them from this score up
