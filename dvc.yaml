@@ -124,6 +124,7 @@ stages:
       - pipeline/common.py
       - pipeline/blocks.py
       - pipeline/nico_arm.py
+      - pipeline/noise.py
       - data/etr/samples.parquet
       - data/etr/layouts.parquet
       - data/renders

@@ -23,7 +23,6 @@ file and row group, which the DataLoader re-raises in the main process.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections import OrderedDict
@@ -37,7 +36,7 @@ import torch
 from torch.utils.data import IterableDataset, default_collate, get_worker_info
 
 from model.vocab import PAD_ID, Tokenizer
-from pipeline.common import InputError, rng_for
+from pipeline.common import InputError, file_sha256, rng_for
 
 METADATA_KEY = b"nico_shards"  # = pipeline.shards.METADATA_KEY (not imported: keep model/ light)
 MANIFEST = "manifest.json"
@@ -122,14 +121,6 @@ def sentences(shard_dir: str | os.PathLike, split: str = "train") -> list[str]:
     return out
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def verify_shards(shard_dir: str | os.PathLike, split: str, hash: bool = False) -> list[tuple[Path, list[int]]]:
     """Check a split's files against the manifest and read their footers; returns, per file, the
     row count of each row group. Raises InputError naming the file on any mismatch."""
@@ -162,7 +153,7 @@ def verify_shards(shard_dir: str | os.PathLike, split: str, hash: bool = False) 
             first_md = md
         elif md != first_md:
             raise InputError(f, "schema metadata", f"differs from {files[0].name}'s (mixed runs?)")
-        if hash and _sha256(f) != entry["sha256"]:
+        if hash and file_sha256(f) != entry["sha256"]:
             raise InputError(f, "sha256", "differs from the manifest (corrupt?)")
         out.append((f, [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]))
     return out

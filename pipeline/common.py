@@ -106,6 +106,15 @@ def get_logger(stage: str) -> logging.Logger:
     return logger
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 class Stopwatch:
     """Wall time since construction, for the stages' closing log line."""
 

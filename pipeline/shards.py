@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from pipeline import blocks, nico_arm
 from pipeline.noise import NoiseRanges
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, rng_for, write_json
+from pipeline.common import InputError, Stopwatch, file_sha256, get_logger, load_params, rng_for, write_json
 
 STAGE = "shards"
 SPLITS = ("train", "val")
@@ -477,14 +477,6 @@ def _part_table(meta_part: pd.DataFrame, images: list[bytes], md: dict[str, Any]
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(md).encode()})
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def write_shards(plan: Plan, out_dir: Path, sp: ShardParams, phash: str) -> tuple[dict[str, list[dict[str, Any]]], Path]:
     """Stream the images into their parts and write data/shards/{split}/part-NNNNN.parquet.
 
@@ -556,7 +548,7 @@ def write_shards(plan: Plan, out_dir: Path, sp: ShardParams, phash: str) -> tupl
                                use_dictionary=[f.name for f in SCHEMA if f.name in ("background_id", "target_class")],
                                write_page_checksum=True)
                 files[split].append({"name": name, "rows": table.num_rows, "bytes": dest.stat().st_size,
-                                     "sha256": _sha256(dest)})
+                                     "sha256": file_sha256(dest)})
                 del images, table, sp_table
         shutil.rmtree(spool_dir)
         return files, tmp
