@@ -169,3 +169,60 @@ stages:
           x: step
           cache: false
           persist: true
+  evaluate:
+    cmd: python -m pipeline.evaluate
+    deps:
+      - pipeline/evaluate.py
+      - pipeline/report.py
+      - pipeline/common.py
+      - pipeline/board.py
+      - pipeline/robot.py
+      - pipeline/nico_arm.py
+      - pipeline/blocks.py
+      - model/metrics.py
+      - model/predict.py
+      - model/checkpoint.py
+      - model/network.py
+      - model/config.py
+      - model/language.py
+      - model/visuomotor.py
+      - model/vocab.py
+      - model/data.py
+      - models
+      - data/shards          # val: the evaluation; train: mean joints (constant control), block distribution
+      - data/etr/layouts.parquet
+      - data/calibration     # projects the predicted grasp point onto the report's example images
+      - data/ik              # read with ik.target: actual (the noisy target centres)
+    params:
+      - seed
+      - backgrounds.board
+      - ik.target
+      - evaluate
+    metrics:
+      - reports/metrics.json:
+          cache: false
+    plots:
+      - reports/evaluate/per_class.csv:
+          cache: false
+          template: bar_horizontal
+          x: ap
+          y: class
+      - reports/evaluate/mse_by_blocks.csv:
+          cache: false
+          x: n_blocks
+          y: mse
+      - reports/evaluate/reach_by_same_class.csv:
+          cache: false
+          x: same_class_blocks
+          y: success_rate
+      - reports/evaluate/figures:
+          cache: false
+    outs:
+      - reports/index.html:
+          cache: false
+      - reports/evaluate/per_cell.csv:
+          cache: false
+      - reports/evaluate/per_joint.csv:
+          cache: false
+      - reports/evaluate/predictions.csv:
+          cache: false

@@ -25,7 +25,7 @@ def test_every_stage_ran_and_is_up_to_date(repo):
     status = dvc(repo, "status", "--json").stdout
     assert json.loads(status) == {}, status
     stages = yaml.safe_load((repo / "dvc.lock").read_text())["stages"]
-    for name in ("etr", "backgrounds", "ik", "shards", "train"):
+    for name in ("etr", "backgrounds", "ik", "shards", "train", "evaluate"):
         assert name in stages
     ids = yaml.safe_load((repo / "params.yaml").read_text())["backgrounds"]["ids"]
     for bg in ids:
@@ -63,3 +63,26 @@ def test_train_wrote_a_loadable_model(repo):
     assert len(model.class_names) == 16 and len(model.tokenizer) > 10
     metrics = json.loads((repo / "metrics/train/metrics.json").read_text())
     assert metrics, metrics
+
+
+METRICS = ["detection.map50", "visuomotor.mse", "reach.success_rate", "reach.wrong_object_rate",
+           "reach.mean_distance_m", "controls.constant_mse", "controls.shuffled_sentence_mse",
+           "bias.pearson_r", "bias.pearson_p"]
+
+
+def test_evaluate_reports_every_metric(repo):
+    metrics = json.loads((repo / "reports/metrics.json").read_text())
+    for dotted in METRICS:
+        node = metrics
+        for part in dotted.split("."):
+            assert part in node, f"{dotted} missing from reports/metrics.json"
+            node = node[part]
+        # a number, or null where it is undefined (e.g. Pearson r over a constant per-cell mAP)
+        assert node is None or isinstance(node, (int, float)), (dotted, node)
+    for name in ("visuomotor.mse", "controls.constant_mse", "controls.shuffled_sentence_mse", "reach.mean_distance_m"):
+        section, key = name.split(".")
+        assert metrics[section][key] >= 0
+    html = (repo / "reports/index.html").read_text()
+    assert "<img" in html and "data:image/png;base64," in html
+    shown = json.loads(dvc(repo, "metrics", "show", "--json").stdout)
+    assert shown, "dvc metrics show lists nothing"

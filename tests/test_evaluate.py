@@ -1,0 +1,325 @@
+"""The `evaluate` stage and `model.predict` on fixture shards (written by pipeline.shards itself)
+with a tiny untrained model: every metric computed, reports written, controls and degenerate
+cases right. `build_fixture` is also used by tests/test_report_browser.py."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from model import metrics as M
+from model.checkpoint import load, save_model
+from model.config import ModelConfig
+from model.network import build_model
+from model.vocab import Tokenizer
+from pipeline import blocks, evaluate, nico_arm, shards
+from pipeline.board import Board
+from pipeline.common import InputError, load_params, rng_for
+
+ROOT = Path(__file__).resolve().parents[1]
+IMG_W, IMG_H = 990, 540
+BGS = ["bg00", "bg12"]
+VAL = ["bg12"]
+# layout -> blocks (shape, colour, x, y, z); two red cubes in layout 2 (class ambiguity 2)
+LAYOUTS = {
+    0: [("cube", "red", 1, 1, 0), ("prism", "blue", 4, 2, 0)],
+    1: [("cube", "green", 2, 5, 0), ("cube", "yellow", 5, 5, 0), ("prism", "white", 3, 3, 0)],
+    2: [("cube", "red", 6, 6, 0), ("cube", "red", 0, 7, 0), ("cube", "gray", 6, 6, 1)],
+    3: [("cube", "magenta", 3, 1, 0), ("cube", "cyan", 7, 7, 0)],
+    4: [("prism", "yellow", 2, 2, 0), ("cube", "white", 5, 0, 0), ("cube", "blue", 4, 4, 0)],
+}
+EVAL = {"batch_size": 3, "workers": 0, "device": "cpu", "iou_threshold": 0.5, "score_threshold": 0.0,
+        "max_detections": 20, "reach_radius": 0.5, "examples": 3, "example_score": 0.0}
+
+
+def board_params() -> dict[str, Any]:
+    return load_params(ROOT / "params.yaml")["backgrounds"]["board"]
+
+
+def box_of(x: int, y: int, z: int) -> list[float]:
+    x1, y1 = 100 + 95 * x, 80 + 50 * y - 20 * z
+    return [float(x1), float(y1), float(x1 + 60), float(y1 + 45)]
+
+
+def look_at_calibration(board: Board) -> dict[str, Any]:
+    """A camera 0.5 m in front of and above the board looking at its centre (1920 x 1080)."""
+    centre = np.array([board.side / 2, board.side / 2, 0.0])
+    eye = centre + np.array([0.0, 0.45, 0.35])
+    z = (centre - eye) / np.linalg.norm(centre - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # board -> camera rotation (rows: camera axes)
+    rvec = cv2.Rodrigues(R)[0].ravel()
+    tvec = -R @ eye
+    K = [[1385.0, 0.0, 964.3], [0.0, 1382.5, 536.8], [0.0, 0.0, 1.0]]
+    return {"K": K, "dist": [0.0] * 5, "rvec": rvec.tolist(), "tvec": tvec.tolist(), "image_size": [1920, 1080]}
+
+
+def make_inputs(root: Path) -> dict[str, Path]:
+    """data/etr, data/renders, data/ik, data/calibration fixtures, then the real shards stage."""
+    etr, rdir, ik, cal = root / "etr", root / "renders", root / "ik", root / "calibration"
+    for d in (etr, rdir, ik, cal):
+        d.mkdir(parents=True, exist_ok=True)
+    lay = pd.DataFrame([dict(layout_id=lid, block_id=b, shape=s, color=c, x=x, y=y, z=z)
+                        for lid, bl in LAYOUTS.items() for b, (s, c, x, y, z) in enumerate(bl)])
+    lay.to_parquet(etr / "layouts.parquet", index=False)
+    samples = []
+    for lid, bl in LAYOUTS.items():
+        for bg in BGS:
+            for v in range(2):
+                sid = f"L{lid}_{bg}_v{v}"
+                t = int(rng_for(5, sid).integers(0, len(bl)))
+                if lid == 2 and t == 0:
+                    t = 2  # block 0 sits under block 2: hidden, not a target
+                s, c = bl[t][0], bl[t][1]
+                samples.append(dict(sample_id=sid, layout_id=lid, background_id=bg, variant=v,
+                                    split="val" if bg in VAL else "train", target_block_id=t,
+                                    sentence=f"pick up the {c} {'cube' if s == 'cube' else 'pyramid'} number {v}"))
+    sdf = pd.DataFrame(samples)
+    sdf.to_parquet(etr / "samples.parquet", index=False)
+    for bg in BGS:
+        rows = []
+        for s in sdf[sdf["background_id"] == bg].itertuples(index=False):
+            bl = LAYOUTS[s.layout_id]
+            boxes, present, visible, classes = [], [], [], []
+            img = np.full((IMG_H, IMG_W, 3), 120, np.uint8)
+            for b, (shape, colour, x, y, z) in enumerate(bl):
+                hidden = s.layout_id == 2 and b == 0
+                box = box_of(x, y, z)
+                boxes.append(None if hidden else box)
+                present.append(not hidden)
+                visible.append(0.0 if hidden else 0.8)
+                classes.append(blocks.class_name(shape, colour))
+                if not hidden:
+                    bgr = tuple(int(255 * v) for v in blocks.COLOUR_RGB[colour][::-1])
+                    cv2.rectangle(img, (int(box[0]), int(box[1])), (int(box[2]), int(box[3])), bgr, -1)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            rows.append(dict(sample_id=s.sample_id, image=buf.tobytes(), boxes=boxes, classes=classes,
+                             block_ids=list(range(len(bl))), visible=visible, present=present,
+                             target_block_id=s.target_block_id))
+        pq.write_table(pa.Table.from_pylist(rows), rdir / f"{bg}.parquet")
+    lo, hi = np.array(nico_arm.JOINT_LOWER), np.array(nico_arm.JOINT_UPPER)
+    grid = []
+    for x in range(8):
+        for y in range(8):
+            for z in range(8):
+                qn = np.clip(np.array([x, y, z, 3, x + y, 7 - z]) / 16.0 + 0.2, 0, 1)
+                grid.append(dict(x=x, y=y, z=z, step="D", q=(lo + qn * (hi - lo)).tolist(), q_norm=qn.tolist(),
+                                 error_m=0.0, reachable=True))
+    pd.DataFrame(grid).to_parquet(ik / "grid.parquet", index=False)
+    (cal / "bg12.json").write_text(json.dumps(look_at_calibration(Board.from_params(board_params()))))
+    params = {"seed": 3, "subset": 0, "backgrounds": {"ids": BGS, "val": VAL}, "ik": {"target": "grid"},
+              "shards": dict(rows_per_file=4, row_group_size=2, shuffle=True, min_target_visible=0.0, compression="zstd")}
+    shards.run(params, etr_dir=etr, renders_dir=rdir, ik_dir=ik, out_dir=root / "shards")
+    return {"etr": etr, "ik": ik, "calibration": cal, "shards": root / "shards"}
+
+
+def tiny_model(models_dir: Path, shard_dir: Path) -> Path:
+    from model.data import joint_limits, sentences
+
+    tok = Tokenizer.build(sentences(shard_dir, "train"))
+    cfg = ModelConfig(backbone="resnet18", input_size=(248, 136), vocab_size=len(tok), max_tokens=12, d_model=32,
+                      heads=4, layers=1, ff_dim=64, hidden=(32, 32), fusion="pooled", pooled_size=(3, 4),
+                      fpn_channels=64, score_thresh=0.0, detections_per_img=20)
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    names, lo, hi = joint_limits(shard_dir)
+    save_model(models_dir / "model.pt", model, cfg, tok, step=5,
+               joints={"names": list(names), "lower": lo.tolist(), "upper": hi.tolist()})
+    return models_dir
+
+
+def stage_params() -> dict[str, Any]:
+    return {"seed": 11, "backgrounds": {"board": board_params()}, "ik": {"target": "grid"}, "evaluate": dict(EVAL)}
+
+
+def build_fixture(root: Path) -> dict[str, Path]:
+    """Fixture inputs, a tiny model, and one run of the stage into root/reports."""
+    dirs = make_inputs(root)
+    dirs["models"] = tiny_model(root / "models", dirs["shards"])
+    dirs["reports"] = root / "reports"
+    evaluate.run(stage_params(), shard_dir=dirs["shards"], models_dir=dirs["models"], etr_dir=dirs["etr"],
+                 ik_dir=dirs["ik"], calib_dir=dirs["calibration"], reports_dir=dirs["reports"], progress=False)
+    return dirs
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return build_fixture(tmp_path_factory.mktemp("evaluate"))
+
+
+def test_metrics_json_has_every_figure(built):
+    m = json.loads((built["reports"] / "metrics.json").read_text())
+    for path in ("detection.map50", "visuomotor.mse", "reach.success_rate", "reach.wrong_object_rate",
+                 "reach.mean_distance_m", "controls.constant_mse", "controls.shuffled_sentence_mse",
+                 "bias.pearson_r", "bias.pearson_p"):
+        sec, key = path.split(".")
+        assert key in m[sec], path
+    assert m["samples"] == 10
+    assert 0.0 <= m["detection"]["map50"] <= 1.0
+    assert set(m["detection"]["per_class"]) == set(blocks.CLASS_NAMES)
+    # visible validation instances: 10 samples, layout 2's bottom block hidden (2 val samples)
+    assert m["detection"]["instances"] == sum(2 * len(b) for b in LAYOUTS.values()) - 2
+    assert m["detection"]["per_class"]["cube_red"]["instances"] == 2 + 2  # layout 0 twice, layout 2's top-left twice
+    # r is a number, or null with the reason written down
+    assert (m["bias"]["pearson_r"] is None) == ("note" in m["bias"])
+    assert set(m["visuomotor"]["mae_deg"]) == set(nico_arm.JOINT_NAMES)
+    assert set(m["visuomotor"]["mse_by_blocks"]) == {"2", "3"}
+    assert sum(v["samples"] for v in m["reach"]["by_same_class_blocks"].values()) == 10
+    assert m["reach"]["radius_m"] == pytest.approx(board_params()["block_size"] / 2)
+    # the fixture's grid joints are not IK solutions: the oracle check is computed, not assumed
+    assert m["reach"]["oracle_mean_distance_m"] > 0
+    assert m["context"]["checkpoint_step"] == 5
+
+
+def test_constant_control_is_the_train_mean(built):
+    m = json.loads((built["reports"] / "metrics.json").read_text())
+    tr = pd.concat([pq.read_table(f).to_pandas() for f in sorted((built["shards"] / "train").glob("*.parquet"))])
+    va = pd.concat([pq.read_table(f).to_pandas() for f in sorted((built["shards"] / "val").glob("*.parquet"))])
+    mean = np.stack(tr["joints_norm"].map(np.asarray)).mean(0)
+    true = np.stack(va["joints_norm"].map(np.asarray))
+    assert m["controls"]["constant_mse"] == pytest.approx(float(((true - mean) ** 2).mean()), rel=1e-6)
+    preds = pd.read_csv(built["reports"] / "evaluate" / "predictions.csv")
+    assert len(preds) == 10 and (preds["sentence"] != preds["shuffled_sentence"]).all()
+    assert m["visuomotor"]["mse"] == pytest.approx(preds["sq_error"].mean(), rel=1e-5)
+    assert m["controls"]["shuffled_sentence_mse"] == pytest.approx(preds["sq_error_shuffled"].mean(), rel=1e-5)
+
+
+def test_reports_written(built):
+    rep = built["reports"]
+    for name in ("per_class", "per_cell", "per_joint", "mse_by_blocks", "reach_by_same_class", "predictions"):
+        assert (rep / "evaluate" / f"{name}.csv").stat().st_size > 0
+    cells = pd.read_csv(rep / "evaluate" / "per_cell.csv")
+    assert len(cells) == 64 and cells["instances"].sum() == 24
+    assert cells.loc[(cells.x == 6) & (cells.y == 6), "instances"].item() == 2  # only the top block of (6, 6) is visible
+    figs = sorted(p.name for p in (rep / "evaluate" / "figures").glob("*.png"))
+    assert figs == sorted(["per_class_ap.png", "pr_curves.png", "cell_heatmaps.png", "bias_scatter.png", "mse.png",
+                           "joint_errors.png", "reach.png", "examples.png"])
+    for f in figs:
+        img = cv2.imread(str(rep / "evaluate" / "figures" / f))
+        assert img is not None and img.shape[0] > 200 and img.std() > 5
+    page = (rep / "index.html").read_text()
+    assert page.count("data:image/png;base64,") == len(figs)
+    assert "src=\"http" not in page and "href=\"http" not in page  # self-contained
+    assert "0.9130" in page and "-0.3263" in page  # the paper's figures beside ours
+
+
+def test_shuffled_path_equals_forward(built):
+    """The hook path (backbone features reused) gives the model's own joints for the same sentences."""
+    from model.data import ShardDataset, collate
+
+    model = load(built["models"])
+    ds = ShardDataset(built["shards"], "val", input_size=model.config.input_size, tokenizer=model.tokenizer)
+    meta = evaluate.read_split_meta(built["shards"], "val")
+    ep = evaluate.EvalParams(batch_size=4, device="cpu")
+    inf = evaluate.run_inference(model, ds, collate, meta["sentence"].tolist(), meta["sample_id"].tolist(), ep,
+                                 torch.device("cpu"), progress=False)
+    np.testing.assert_allclose(inf.joints_shuffled, inf.joints, atol=1e-6)
+    assert inf.sample_ids == meta["sample_id"].tolist()
+
+
+def test_perfect_predictions(built):
+    """Detections = ground truth and joints = labels: mAP 1, MSE 0, every reach as the oracle's;
+    the per-cell mAP is constant, so Pearson r is undefined and says why."""
+    from model.data import ShardDataset
+
+    ds = ShardDataset(built["shards"], "val", input_size=(248, 136))
+    items = list(ds)
+    meta = evaluate.read_split_meta(built["shards"], "val")
+    cells = evaluate.block_cells(meta, evaluate.read_layout_cells(built["etr"] / "layouts.parquet"), "layouts")
+    true = np.stack(meta["joints_norm"].map(np.asarray)).astype(float)
+    gts = [{"boxes": it["boxes"].numpy(), "labels": it["labels"].numpy()} for it in items]
+    dets = [{"boxes": g["boxes"], "scores": np.linspace(0.9, 0.5, len(g["boxes"])), "labels": g["labels"]} for g in gts]
+    inf = evaluate.Inference(meta["sample_id"].tolist(), dets, gts, true, true)
+    board = Board.from_params(board_params())
+    tc = np.stack(meta["target_cell"].map(np.asarray))
+    targets = board.cell_centre(tc[:, 0], tc[:, 1], tc[:, 2])
+    lo, hi = ds.joint_lower.astype(float), ds.joint_upper.astype(float)
+
+    def fake_fk(q):  # an arm that always reaches the labelled cell exactly
+        return targets.copy()
+
+    res = evaluate.compute_results(inf, meta, cells, ds.class_names, ds.joint_names, lo, hi, true.mean(0), board,
+                                   fake_fk, targets, meta["sentence"].tolist()[::-1], 0.5, {})
+    m = res.metrics
+    assert m["detection"]["map50"] == 1.0
+    assert m["visuomotor"]["mse"] == 0.0 and m["controls"]["shuffled_sentence_mse"] == 0.0
+    assert m["reach"]["success_rate"] == 1.0 and m["reach"]["wrong_object_rate"] == 0.0
+    assert m["bias"]["pearson_r"] is None and "constant" in m["bias"]["note"]
+    safe = evaluate.json_safe(m)
+    json.dumps(safe, allow_nan=False)
+
+
+def test_bad_inputs(built, tmp_path):
+    with pytest.raises(InputError, match="evaluate"):
+        evaluate.EvalParams.from_params({})
+    with pytest.raises(InputError, match="unknown keys"):
+        evaluate.EvalParams.from_params({"evaluate": {"batch": 2}})
+    with pytest.raises(InputError, match="sample 'a' sentence"):
+        evaluate.check_sentences(["one two three four"], ["a"], 3, Path("val"))
+    lay = pd.read_parquet(built["etr"] / "layouts.parquet")
+    lay[lay["layout_id"] != 4].to_parquet(tmp_path / "layouts.parquet", index=False)
+    meta = evaluate.read_split_meta(built["shards"], "val")
+    with pytest.raises(InputError, match="layout 4 block"):
+        evaluate.block_cells(meta, evaluate.read_layout_cells(tmp_path / "layouts.parquet"), tmp_path / "layouts.parquet")
+    with pytest.raises(InputError, match="missing"):
+        evaluate.read_layout_cells(tmp_path / "nope.parquet")
+
+
+def test_predict_cli(built, tmp_path, capsys):
+    from model import predict
+
+    rows = pq.read_table(sorted((built["shards"] / "val").glob("*.parquet"))[0]).to_pylist()
+    img_path = tmp_path / "scene.jpg"
+    img_path.write_bytes(rows[0]["image"])
+    out = tmp_path / "pred.png"
+    assert predict.main(["--checkpoint", str(built["models"]), "--image", str(img_path), "--text", rows[0]["sentence"],
+                         "--out", str(out), "--score", "0.0"]) == 0
+    text = capsys.readouterr().out
+    for name in nico_arm.JOINT_NAMES:
+        assert name in text
+    assert text.count(" rad ") == 6 and text.count(" deg ") == 6 and "detections (" in text
+    pic = cv2.imread(str(out))
+    assert pic is not None and pic.shape[:2] == (IMG_H, IMG_W)
+    # the same through the function, with a calibration: a grasp point in the image's pixels
+    model = load(built["models"])
+    calib = json.loads((built["calibration"] / "bg12.json").read_text())
+    board = Board.from_params(board_params())
+    p = predict.predict(model, predict.load_image(img_path), rows[0]["sentence"], 0.0, calib, board)
+    assert p.joints_rad.shape == (6,) and np.all(p.joints_rad >= np.array(nico_arm.JOINT_LOWER) - 1e-9)
+    assert p.grasp_px.shape == (2,) and p.target is not None and "grasp point" in p.target_reason
+    # the boxes come back in the pixels of the image passed in (990 x 540), not the model's input
+    assert p.boxes.size == 0 or p.boxes[:, 2].max() > 248
+    assert predict.main(["--checkpoint", str(built["models"]), "--image", str(tmp_path / "missing.jpg"),
+                         "--text", "x"]) == 2
+
+
+def test_projection_follows_the_resize():
+    """predict's projection: OpenCV's pinhole projection in the calibrated photo, then the pixel
+    mapping of cv2.resize, u' = (u + 0.5) * s - 0.5 (pipeline.ar_render.scale_intrinsics)."""
+    from model.predict import project_board_points
+
+    board = Board.from_params(board_params())
+    c = look_at_calibration(board)
+    pts = board.cell_centre(np.array([0, 3, 7]), np.array([0, 5, 7]), np.array([0, 1, 4]))
+    full = cv2.projectPoints(pts, np.asarray(c["rvec"]), np.asarray(c["tvec"]), np.asarray(c["K"]), np.zeros(5))[0][:, 0]
+    np.testing.assert_allclose(project_board_points(c, pts, (1920, 1080)), full, atol=1e-6)
+    s = np.array([990 / 1920, 540 / 1080])
+    np.testing.assert_allclose(project_board_points(c, pts, (990, 540)), (full + 0.5) * s - 0.5, atol=1e-6)
+
+
+def test_named_class():
+    from model.predict import named_class
+
+    assert named_class("take the purple one on top of the blue block", blocks.CLASS_NAMES) == ("magenta", "cube")
+    assert named_class("Pick up the turquoise pyramid", blocks.CLASS_NAMES) == ("cyan", "pyramid")
+    assert named_class("grab it", blocks.CLASS_NAMES) == (None, None)
