@@ -281,7 +281,7 @@ def normalise_render_row(path: Path, row: Mapping[str, Any], image_size: tuple[i
         bw = f"{where} block {block_ids[k]}"
         if not (0.0 <= v <= 1.0):
             raise InputError(path, bw, f"visible fraction {v} outside [0, 1]")
-        if flag is False or (b is None and flag is None):  # hidden: whatever box it has is a placeholder
+        if flag is False or (b is None and flag is None):  # hidden: any box it carries is not its own
             out_boxes.append(None)
             out_present.append(False)
             continue

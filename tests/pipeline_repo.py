@@ -58,3 +58,13 @@ def make_repo(dest: Path) -> Path:
 
 def quick_args(*extra: str) -> list[str]:
     return [a for kv in (*QUICK, *extra) for a in ("-S", kv)]
+
+
+def shared_cache(root: Path, tmp_path_factory) -> Path:
+    """Point `root`'s DVC cache (config.local) at one cache per test session: a second test
+    module's full quick run then restores the stages it shares with the first from DVC's run
+    cache (all but `train`, `ik` and `evaluate`: DVC keeps stages with persistent or uncached
+    plain outputs out of the run cache)."""
+    cache = tmp_path_factory.getbasetemp() / "dvc-cache"
+    dvc(root, "cache", "dir", "--local", str(cache))
+    return cache

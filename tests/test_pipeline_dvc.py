@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from tests.pipeline_repo import dvc, make_repo, quick_args
+from tests.pipeline_repo import dvc, make_repo, quick_args, shared_cache
 
 pytestmark = pytest.mark.slow
 
@@ -17,6 +17,7 @@ pytestmark = pytest.mark.slow
 def repo(tmp_path_factory):
     """A copy of the project after `dvc exp run` of the quick configuration."""
     root = make_repo(tmp_path_factory.mktemp("pipeline"))
+    shared_cache(root, tmp_path_factory)  # stages another module already ran come from the run cache
     dvc(root, "exp", "run", *quick_args())
     return root
 
