@@ -15,13 +15,7 @@ from pipeline.common import InputError
 SIZE = (248, 136)  # (W, H): tiny, so the tests stay fast on two shared cores
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: on shared cores OpenMP's spinning threads slow steps down ~10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def tiny(**kw) -> ModelConfig:

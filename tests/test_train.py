@@ -124,13 +124,7 @@ def fixed_loss(model: torch.nn.Module, tokenizer: Tokenizer, n: int) -> float:
 # ----------------------------------------------------------------------------- tests
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: on shared cores OpenMP's spinning threads slow steps down ~10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def test_batches_resume_where_they_stopped():
