@@ -140,9 +140,14 @@ def backbone_specs(seeds: Sequence[int] = DEFAULT_SEEDS, backbones: Sequence[str
     return _specs("backbones", rows, seeds, extra)
 
 
-def dvc(*args: str, cwd: Path = Path("."), check: bool = True) -> subprocess.CompletedProcess:
-    """`dvc <args>` with this interpreter's DVC, output captured."""
-    proc = subprocess.run([sys.executable, "-m", "dvc", *args], cwd=cwd, capture_output=True, text=True)
+def dvc(*args: str, cwd: Path = Path("."), check: bool = True, timeout_s: float | None = None) -> subprocess.CompletedProcess:
+    """`dvc <args>` with this interpreter's DVC, output captured; a call past `timeout_s` is killed
+    and raised as RuntimeError."""
+    try:
+        proc = subprocess.run([sys.executable, "-m", "dvc", *args], cwd=cwd, capture_output=True, text=True,
+                              timeout=timeout_s)
+    except subprocess.TimeoutExpired as e:
+        raise RuntimeError(f"ERROR: dvc {' '.join(args)} did not answer within {timeout_s:.0f} s (killed)") from e
     if check and proc.returncode != 0:
         raise RuntimeError(f"dvc {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return proc
@@ -191,13 +196,17 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+SHOW_TIMEOUT_S = 120.0  # `dvc exp show` was seen to deadlock (a futex wait) while the queue worked
+
+
 def show(cwd: Path = Path(".")) -> list[ExpResult]:
     """Every experiment of the current commit, with its params and metrics."""
-    return parse_exp_show(json.loads(dvc("exp", "show", "--json", cwd=cwd).stdout))
+    return parse_exp_show(json.loads(dvc("exp", "show", "--json", cwd=cwd, timeout_s=SHOW_TIMEOUT_S).stdout))
 
 
 def _show_retrying(cwd: Path, poll_s: float, log: Any, tries: int = 6) -> list[ExpResult]:
-    """show(), retried: `dvc exp show` can fail on a run-info file a worker is just replacing."""
+    """show(), retried: `dvc exp show` can fail on a run-info file a worker is just replacing,
+    and was seen to hang (killed after SHOW_TIMEOUT_S, then retried)."""
     for attempt in range(1, tries + 1):
         try:
             return show(cwd)
