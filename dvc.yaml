@@ -7,6 +7,7 @@ stages:
       - pipeline/etr.py
       - pipeline/etr_format.py
       - pipeline/etr_generator.py
+      - pipeline/etr_language.py   # the command grammar, imported by the generator
       - pipeline/samples.py
       - pipeline/blocks.py
       - pipeline/common.py
@@ -125,10 +126,13 @@ stages:
       - pipeline/blocks.py
       - pipeline/nico_arm.py
       - pipeline/noise.py
+      - pipeline/ar_render.py   # scale_intrinsics: each camera's K at the stored image size
+      - pipeline/board.py
       - data/etr/samples.parquet
       - data/etr/layouts.parquet
       - data/renders
       - data/ik
+      - data/calibration        # the cameras, into the shard metadata
     params:
       - seed
       - subset
@@ -148,6 +152,7 @@ stages:
       - model/network.py
       - model/language.py
       - model/visuomotor.py
+      - model/grounding.py
       - model/config.py
       - model/checkpoint.py
       - model/vocab.py
@@ -155,6 +160,9 @@ stages:
       - data/shards
     params:
       - train
+      - backgrounds.board.square_size   # the grounded head's camera rays
+      - backgrounds.board.block_size
+      - backgrounds.board.levels
     outs:
       - models
       - data/train:          # resume state (model + optimiser + data position), kept across runs
@@ -174,6 +182,8 @@ stages:
     deps:
       - pipeline/evaluate.py
       - pipeline/report.py
+      - pipeline/etr_format.py     # model/predict.py reads sentences like the etr stage
+      - pipeline/etr_language.py
       - pipeline/common.py
       - pipeline/board.py
       - pipeline/robot.py
@@ -186,6 +196,7 @@ stages:
       - model/config.py
       - model/language.py
       - model/visuomotor.py
+      - model/grounding.py
       - model/vocab.py
       - model/data.py
       - models
@@ -225,4 +236,6 @@ stages:
       - reports/evaluate/per_joint.csv:
           cache: false
       - reports/evaluate/predictions.csv:
+          cache: false
+      - reports/evaluate/per_background.csv:
           cache: false

@@ -6,6 +6,7 @@ subset: 0              # keep the first N samples of the canonical order; 0 = al
 etr:
   source: synthetic    # or a path to an ETR treebank: a folder or a .zip with layouts.xml ...
   discard_commented: true
+  max_words: 64        # a longer command is discarded (discarded.csv); keep <= train.language.max_tokens
   generator:           # the built-in ETR-format generator (used when source is synthetic)
     layouts: 625
     chain_length: 5    # layouts per chain; neighbours differ by one moved block (2 scenes per link)
@@ -116,29 +117,36 @@ shards:
   min_target_visible: 0.0  # a target flagged hidden, or visible below this fraction, excludes its sample
   compression: zstd        # Parquet codec of the columns other than the JPEG bytes (stored as they are)
 
-train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 32k iterations, batch 1)
-  backbone: resnet152    # resnet18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121
+train:                   # the CPU profile: learns from random weights in ~1 h on 2 cores (README; the paper's: `python -m pipeline.experiments queue paper`)
+  backbone: resnet18     # resnet18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121 (paper: resnet152)
   pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
-  norm: auto             # batch norm: auto = frozen with pretrained weights, trainable without; or batch|frozen
+  norm: group            # group: GroupNorm in backbone, FPN and heads (from scratch, any batch); auto: BN, frozen with pretrained weights; batch|frozen
   trainable_layers: 5    # ResNet stages that train (5 = all)
-  input_size: [990, 540] # [width, height] the images are resized to
+  fpn_channels: 128      # FPN and head width (paper: 256)
+  input_size: [496, 272] # [width, height] the images are resized to (paper: [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
-  iterations: 32000
-  batch_size: 1          # per process
+  iterations: 3600       # ~50 min here (paper: 32000)
+  batch_size: 2          # per process (paper: 1)
+  samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)
   seed: 0                # initial weights and data order; the paper's three repetitions are seeds 0, 1, 2
-  loss: {reg: 1.0, cls: 1.0, vis: 1.0}   # l1 SL1 + l2 FL + l3 MSE; 0 turns a task off
-  optimizer: {lr: 1.0e-5, betas: [0.9, 0.999], eps: 1.0e-9}   # Adam
-  plateau_every: 1000    # check the mean primary MSE (total loss when vis is off) every this many iterations
-  plateau_patience: 2    # reduce the lr after this many checks without improvement
+  loss: {reg: 1.0, cls: 1.0, vis: 1.0, ground: 1.0}   # l1 SL1 + l2 FL + l3 MSE (+ grounding, fusion grounded); 0 turns a task off
+  smooth_l1_beta: 0.1111 # keras-retinanet's sigma 3 (torchvision's smooth L1 uses 1.0)
+  optimizer: {name: adamw, lr: 2.0e-4, betas: [0.9, 0.999], eps: 1.0e-8, weight_decay: 1.0e-4}   # paper: adam, 1e-5, eps 1e-9, no decay
+  warmup: 200            # iterations of linear lr warm-up (paper: 0)
+  schedule: cosine       # cosine: decay to 0 at `iterations`; plateau: the paper's reduce-on-plateau below
+  grad_clip: 5.0         # global gradient-norm clip; 0 = off (paper: off)
+  plateau_every: 200     # check the mean primary MSE (total loss when vis is off) every this many iterations
+  plateau_patience: 2    # (schedule plateau) reduce the lr after this many checks without improvement
   plateau_factor: 0.1
-  checkpoint_every: 1000 # resume state (data/train/state.pt) every this many iterations
-  log_every: 100         # dvclive points: mean of each loss over this many iterations
-  workers: 2             # DataLoader processes per training process
+  checkpoint_every: 200  # resume state (data/train/state.pt) every this many iterations
+  log_every: 20          # dvclive points: mean of each loss over this many iterations
+  workers: 1             # DataLoader processes per training process
   worker_start: spawn    # spawn|forkserver|fork: forked workers can deadlock on thread pools the parent started
   anchors:               # the original implementation's tuned anchors (P3-P7, strides 8..128)
     sizes: [30, 53, 90, 100, 150]
     ratios: [0.5, 1.0, 1.5]
     scales: [1.0, 1.26, 1.587]
+    scale_with_input: true   # sizes are pixels of the 990-wide image: scale them with input_size (paper: false, 990 wide)
   language:              # Transformer encoder over the word ids
     max_tokens: 64       # the semantic nodes' width; a longer training sentence is an error
     d_model: 128
@@ -147,10 +155,15 @@ train:                   # the paper's visuomotor runs (ResNet-152, Adam 1e-5, 3
     ff_dim: 256
     dropout: 0.1
   visuomotor:
-    visual_nodes: 4      # per anchor, like box regression
-    semantic_nodes: 4    # per token
-    hidden: [900, 900]   # sigmoid dense layers before the 6 sigmoid joints
-    fusion: paper        # paper: every anchor's nodes (~365M weights in the first dense layer at 990 x 540); pooled: cheaper
+    fusion: grounded     # grounded: sentence attention over the anchors + camera rays (model/grounding.py); paper: every anchor's nodes; pooled: pyramid pooled
+    teacher_forcing: 0.5 # (grounded) share of training samples whose joints MLP gets the true target box instead of the attended one
+    feature_dim: 0       # (grounded) attended visual features beside the box geometry; 0 = geometry alone
+    replay: 4096         # (grounded) the joints MLP also fits the true boxes of the last N training samples seen ...
+    replay_batch: 64     # ... this many per step (0 replay = off)
+    camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
+    visual_nodes: 4      # (paper/pooled) per anchor, like box regression
+    semantic_nodes: 4    # (paper/pooled) per token
+    hidden: [256, 256]   # dense layers before the 6 sigmoid joints (paper: [900, 900] sigmoid; grounded: ReLU)
     pooled_size: [9, 16] # [height, width] each FPN level is pooled to, for fusion: pooled
 
 evaluate:                # the validation set through the trained model -> reports/ (metrics.json, index.html)
@@ -163,3 +176,5 @@ evaluate:                # the validation set through the trained model -> repor
   reach_radius: 0.5      # simulated reach succeeds within this many block edges of the target's centre
   examples: 8            # validation images drawn in the report (seeded choice)
   example_score: 0.3     # detections drawn on them from this score up
+  max_samples: 1500      # the first N validation samples (the shards' seeded order, ~N/3 per background); 0 = all 7,500
+  train_samples: 500     # the first N training samples beside them (fitting vs generalising); 0 = none

@@ -15,6 +15,7 @@ noise) at params render.jpeg_quality, so that decode cost and file size are real
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -82,8 +83,12 @@ def build_synthetic(root: Path, n: int, quality: int, seed: int) -> Path:
         renders[bg].append(dict(sample_id=sid, image=buf.tobytes(), boxes=boxes, classes=classes,
                                 block_ids=list(range(nb)), visible=[1.0] * nb, present=[True] * nb,
                                 target_block_id=tgt))
-    for d in ("etr", "renders", "ik"):
+    for d in ("etr", "renders", "ik", "calibration"):
         (root / d).mkdir(parents=True)
+    for bg in bgs:  # a camera 0.6 m above the board looking straight down (only read into the metadata)
+        (root / "calibration" / f"{bg}.json").write_text(json.dumps({
+            "K": [[1385.0, 0.0, 964.3], [0.0, 1382.5, 536.8], [0.0, 0.0, 1.0]], "dist": [0.0] * 5,
+            "rvec": [3.14159265, 0.0, 0.0], "tvec": [-0.12, 0.12, 0.6], "image_size": [1920, 1080]}))
     pd.DataFrame(lay_rows).to_parquet(root / "etr" / "layouts.parquet", index=False)
     pd.DataFrame(samples).to_parquet(root / "etr" / "samples.parquet", index=False)
     for bg, rows in renders.items():
@@ -94,7 +99,8 @@ def build_synthetic(root: Path, n: int, quality: int, seed: int) -> Path:
     pd.DataFrame(grid).to_parquet(root / "ik" / "grid.parquet", index=False)
     params = load_params()
     params = {**params, "backgrounds": {**params["backgrounds"], "ids": bgs}, "ik": {"target": "grid"}}
-    shards.run(params, etr_dir=root / "etr", renders_dir=root / "renders", ik_dir=root / "ik", out_dir=root / "shards")
+    shards.run(params, etr_dir=root / "etr", renders_dir=root / "renders", ik_dir=root / "ik", out_dir=root / "shards",
+               calib_dir=root / "calibration")
     return root / "shards"
 
 

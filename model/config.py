@@ -12,8 +12,9 @@ BACKBONES = (
     "resnet18", "resnet34", "resnet50", "resnet101", "resnet152",
     "mobilenet_v2", "mobilenet_v3_large", "mobilenet_v3_small", "densenet121",
 )
-FUSIONS = ("paper", "pooled")
-NORMS = ("auto", "batch", "frozen")
+FUSIONS = ("paper", "pooled", "grounded")
+NORMS = ("auto", "batch", "frozen", "group")
+ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
 
 
 @dataclass
@@ -23,7 +24,7 @@ class ModelConfig:
     backbone: str = "resnet152"
     input_size: tuple[int, int] = (990, 540)  # (width, height): every image is resized to this
     size_divisible: int = 32  # the batched image is padded to a multiple (torchvision's default)
-    norm: str = "auto"  # auto: frozen batch norm with pretrained weights, trainable without
+    norm: str = "auto"  # auto: frozen batch norm with pretrained weights, trainable without; group: GroupNorm
     trainable_layers: int = 5  # ResNet stages left trainable (5 = all, as the paper)
     fpn_channels: int = 256
     class_names: tuple[str, ...] = CLASS_NAMES
@@ -31,6 +32,7 @@ class ModelConfig:
     anchor_sizes: tuple[float, ...] = (30, 53, 90, 100, 150)
     anchor_ratios: tuple[float, ...] = (0.5, 1.0, 1.5)
     anchor_scales: tuple[float, ...] = (1.0, 1.26, 1.587)
+    smooth_l1_beta: float = 1.0 / 9.0  # keras-retinanet's sigma 3 (torchvision's smooth_l1: 1.0)
     # Language encoder (Transformer over token ids; id 0 is padding).
     vocab_size: int = 2
     max_tokens: int = 48
@@ -44,12 +46,22 @@ class ModelConfig:
     semantic_nodes: int = 4  # dense units per token of the encoded sentence
     hidden: tuple[int, ...] = (900, 900)
     joints: int = 6
-    fusion: str = "paper"  # paper: every anchor's nodes; pooled: pyramid pooled to pooled_size
+    fusion: str = "paper"  # paper: every anchor's nodes; pooled: pyramid pooled; grounded: model.grounding
     pooled_size: tuple[int, int] = (9, 16)  # (height, width) per level for fusion=pooled
+    teacher_forcing: float = 0.5  # grounded: share of training samples whose joints MLP sees the true target box
+    feature_dim: int = 0  # grounded: attended visual features beside the box geometry (0 = geometry alone)
+    replay: int = 0  # grounded: the MLP also fits boxes of the last N training samples (0 = off)
+    replay_batch: int = 64  # rows drawn from that memory per step
+    camera: bool = False  # the image's camera (intrinsics, board pose) as an input of the joints
+    image_size: tuple[int, int] = (990, 540)  # (width, height) of the stored images, where K holds
+    square_size: float = 0.03  # board geometry, for the grounded head's camera rays (metres)
+    block_size: float = 0.026
+    levels: int = 8
     # Loss weights: l1 * SL1(boxes) + l2 * FL(classes) + l3 * MSE(joints); 0 turns a task off.
     loss_reg: float = 1.0
     loss_cls: float = 1.0
     loss_vis: float = 1.0
+    loss_ground: float = 0.0  # the grounded head's attention loss (target box); unused by other fusions
     # Detection post-processing (torchvision's RetinaNet defaults).
     score_thresh: float = 0.05
     nms_thresh: float = 0.5
@@ -93,7 +105,15 @@ class ModelConfig:
             raise bad("fusion", f"expected one of {FUSIONS}")
         if len(self.pooled_size) != 2 or min(self.pooled_size) < 1:
             raise bad("pooled_size", "expected [height, width] >= 1")
-        for key in ("loss_reg", "loss_cls", "loss_vis"):
+        if self.replay < 0 or self.replay_batch < 1 or self.feature_dim < 0:
+            raise bad("replay", "replay >= 0, replay_batch >= 1, feature_dim >= 0")
+        if self.replay and self.feature_dim:
+            raise bad("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
+        if not 0 <= self.teacher_forcing <= 1:
+            raise bad("teacher_forcing", "expected a probability in [0, 1]")
+        if not self.smooth_l1_beta > 0:
+            raise bad("smooth_l1_beta", "must be > 0")
+        for key in ("loss_reg", "loss_cls", "loss_vis", "loss_ground"):
             if getattr(self, key) < 0 or not math.isfinite(getattr(self, key)):
                 raise bad(key, "loss weights must be finite and >= 0")
 
@@ -136,20 +156,30 @@ class ModelConfig:
         return cls(**d)
 
 
-def config_from_params(train: dict[str, Any], vocab_size: int) -> ModelConfig:
-    """The model config from params.yaml's `train` section (keys documented there)."""
+def config_from_params(train: dict[str, Any], vocab_size: int, image_size: tuple[int, int] = (990, 540),
+                       board: dict[str, Any] | None = None) -> ModelConfig:
+    """The model config from params.yaml's `train` section (keys documented there), the stored
+    image size and the board geometry (`backgrounds.board`)."""
     lang = train.get("language", {})
     vm = train.get("visuomotor", {})
     anchors = train.get("anchors", {})
     loss = train.get("loss", {})
+    board = board or {}
     default = ModelConfig()
+    input_size = tuple(train.get("input_size", default.input_size))
+    sizes = tuple(anchors.get("sizes", default.anchor_sizes))
+    if anchors.get("scale_with_input", False):
+        # the tuned sizes are pixels of a 990-wide image: keep them the same fraction of the image
+        sizes = tuple(round(float(v) * input_size[0] / ANCHOR_REFERENCE_WIDTH, 3) for v in sizes)
     return ModelConfig(
         backbone=train.get("backbone", default.backbone),
-        input_size=tuple(train.get("input_size", default.input_size)),
+        input_size=input_size,
         size_divisible=train.get("size_divisible", default.size_divisible),
         norm=train.get("norm", default.norm),
         trainable_layers=train.get("trainable_layers", default.trainable_layers),
-        anchor_sizes=tuple(anchors.get("sizes", default.anchor_sizes)),
+        fpn_channels=int(train.get("fpn_channels", default.fpn_channels)),
+        smooth_l1_beta=float(train.get("smooth_l1_beta", default.smooth_l1_beta)),
+        anchor_sizes=sizes,
         anchor_ratios=tuple(anchors.get("ratios", default.anchor_ratios)),
         anchor_scales=tuple(anchors.get("scales", default.anchor_scales)),
         vocab_size=vocab_size,
@@ -164,9 +194,19 @@ def config_from_params(train: dict[str, Any], vocab_size: int) -> ModelConfig:
         hidden=tuple(vm.get("hidden", default.hidden)),
         fusion=vm.get("fusion", default.fusion),
         pooled_size=tuple(vm.get("pooled_size", default.pooled_size)),
+        camera=bool(vm.get("camera", default.camera)),
+        teacher_forcing=float(vm.get("teacher_forcing", default.teacher_forcing)),
+        feature_dim=int(vm.get("feature_dim", default.feature_dim)),
+        replay=int(vm.get("replay", default.replay)),
+        replay_batch=int(vm.get("replay_batch", default.replay_batch)),
+        image_size=tuple(int(v) for v in image_size),
+        square_size=float(board.get("square_size", default.square_size)),
+        block_size=float(board.get("block_size", default.block_size)),
+        levels=int(board.get("levels", default.levels)),
         loss_reg=float(loss.get("reg", default.loss_reg)),
         loss_cls=float(loss.get("cls", default.loss_cls)),
         loss_vis=float(loss.get("vis", default.loss_vis)),
+        loss_ground=float(loss.get("ground", default.loss_ground)),
     )
 
 

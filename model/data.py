@@ -40,7 +40,7 @@ from pipeline.common import InputError, file_sha256, rng_for
 
 METADATA_KEY = b"nico_shards"  # = pipeline.shards.METADATA_KEY (not imported: keep model/ light)
 MANIFEST = "manifest.json"
-_COLUMNS = ("sample_id", "sentence", "image", "boxes", "classes", "present", "block_ids", "variant",
+_COLUMNS = ("sample_id", "background_id", "sentence", "image", "boxes", "classes", "present", "block_ids", "variant",
             "target_class", "target_box", "target_cell", "joints", "joints_norm")
 
 
@@ -96,14 +96,36 @@ def class_names(shard_dir: str | os.PathLike, split: str = "train") -> tuple[str
     return tuple(shard_metadata(shard_dir, split)["class_names"])
 
 
+JOINT_NORMALISATION = "train_minmax"  # = pipeline.shards.JOINT_NORMALISATION
+
+
+def joint_range(md: dict[str, Any], source: str | os.PathLike = "shards") -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) per joint in radians by which the shards' joints_norm were scaled (the training
+    split's label range, as the original code normalises)."""
+    if md.get("joint_normalisation") != JOINT_NORMALISATION or "joint_min" not in md:
+        raise InputError(source, "schema metadata", "joints not normalised by the training split's min/max "
+                         "(shards written before that change: rerun `dvc repro shards`)")
+    return np.asarray(md["joint_min"], float), np.asarray(md["joint_max"], float)
+
+
 def joint_limits(shard_dir: str | os.PathLike, split: str = "train") -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
-    """(joint names, lower, upper) in radians, in the shards' joint order."""
+    """(joint names, min, max) in radians, in the shards' joint order: the range that maps the
+    joints onto [0, 1] (the training split's label range)."""
     md = shard_metadata(shard_dir, split)
-    return tuple(md["joint_names"]), np.asarray(md["joint_lower"], float), np.asarray(md["joint_upper"], float)
+    lo, hi = joint_range(md, Path(shard_dir) / split)
+    return tuple(md["joint_names"]), lo, hi
+
+
+def camera_vector(cam: dict[str, Any]) -> np.ndarray:
+    """A camera {K, R, t} (K at the stored image size; R, t board -> OpenCV camera) as the 16
+    numbers the model takes: fx, fy, cx, cy, R row by row, t."""
+    K = np.asarray(cam["K"], np.float64)
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.asarray(cam["R"], np.float64).ravel(),
+                           np.asarray(cam["t"], np.float64).ravel()]).astype(np.float32)
 
 
 def denormalise(joints_norm: Any, lower: Any, upper: Any) -> Any:
-    """Normalised joints ([0, 1] by the limits) back to radians; numpy arrays or tensors."""
+    """Normalised joints ([0, 1] over [lower, upper]) back to radians; numpy arrays or tensors."""
     if isinstance(joints_norm, torch.Tensor):
         lower = torch.as_tensor(lower, dtype=joints_norm.dtype, device=joints_norm.device)
         upper = torch.as_tensor(upper, dtype=joints_norm.dtype, device=joints_norm.device)
@@ -221,7 +243,7 @@ class ShardDataset(IterableDataset):
     def __init__(self, shard_dir: str | Path, split: str, input_size: tuple[int, int] | None = None,
                  tokenizer: Tokenizer | None = None, shuffle: bool = False, seed: int = 0, *,
                  batch_size: int = 1, shuffle_window: int = 4, rank: int | None = None,
-                 world_size: int | None = None, verify: str = "size"):
+                 world_size: int | None = None, verify: str = "size", rows: Sequence[int] | None = None):
         super().__init__()
         if verify not in ("size", "hash"):
             raise ValueError(f"verify must be 'size' or 'hash', not {verify!r}")
@@ -236,8 +258,10 @@ class ShardDataset(IterableDataset):
         self.class_names = tuple(self.meta["class_names"])
         self._class_index = {c: i for i, c in enumerate(self.class_names)}
         self.joint_names = tuple(self.meta["joint_names"])
-        self.joint_lower = np.asarray(self.meta["joint_lower"], np.float32)
-        self.joint_upper = np.asarray(self.meta["joint_upper"], np.float32)
+        # joint_lower/upper: the range joints_norm spans (the training split's min/max, radians)
+        lo, hi = joint_range(self.meta, self.files[0])
+        self.joint_lower, self.joint_upper = lo.astype(np.float32), hi.astype(np.float32)
+        self.cameras = {bg: camera_vector(c) for bg, c in self.meta.get("cameras", {}).items()}
         self.image_size = tuple(int(v) for v in self.meta["image_size"])  # stored (W, H)
         self.input_size = self.image_size if input_size is None else (int(input_size[0]), int(input_size[1]))
         self.tokenizer, self.shuffle, self.seed = tokenizer, bool(shuffle), int(seed)
@@ -250,6 +274,10 @@ class ShardDataset(IterableDataset):
                 self._groups.append((fi, gi, start, n))
                 start += n
         self._n = start
+        # rows: only these global rows (file order), in this order: a fixed part of a split
+        self._rows = None if rows is None else np.asarray(rows, np.int64)
+        if self._rows is not None and (self._rows.size and (self._rows.min() < 0 or self._rows.max() >= self._n)):
+            raise ValueError(f"rows outside 0..{self._n - 1}")
         self._starts = np.array([g[2] for g in self._groups], np.int64)
         if world_size is None:  # torch.distributed decides, when it is up
             dist = torch.distributed
@@ -281,11 +309,16 @@ class ShardDataset(IterableDataset):
         self._skip = int(n)
 
     def __len__(self) -> int:
-        return len(range(self.rank, self._n, self.world_size))
+        n = self._n if self._rows is None else len(self._rows)
+        return len(range(self.rank, n, self.world_size))
 
     def epoch_order(self, epoch: int | None = None) -> np.ndarray:
         """Global row numbers of the whole split (all ranks) in this epoch's order."""
         epoch = self.epoch if epoch is None else int(epoch)
+        if self._rows is not None:
+            if not self.shuffle:
+                return self._rows
+            return self._rows[rng_for(self.seed, "ShardDataset", self.split, epoch).permutation(len(self._rows))]
         if not self.shuffle:
             return np.arange(self._n, dtype=np.int64)
         rng = rng_for(self.seed, "ShardDataset", self.split, epoch)
@@ -364,7 +397,13 @@ class ShardDataset(IterableDataset):
             sentence=sentence,
             variant=int(g["variant"][i]),
             n_blocks=len(g["block_ids"][i]),  # every block of the layout, visible or not
+            background_id=g["background_id"][i],
         )
+        cam = self.cameras.get(g["background_id"][i])
+        if cam is None:
+            raise InputError(g["_path"], f"sample {sid!r}", f"no camera for background {g['background_id'][i]!r} "
+                             "in the schema metadata")
+        item["camera"] = torch.from_numpy(cam)
         if self.tokenizer is not None:
             item["tokens"] = torch.tensor(self.tokenizer.encode(sentence), dtype=torch.long)
         return item
@@ -438,11 +477,11 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
     if get_worker_info() is not None and all(u is not None for u in u8):
         out._image_u8 = u8[0].unsqueeze(0) if len(u8) == 1 else torch.stack(u8)
         out._image_float = out["image"]
-    for key in ("joints", "joints_rad", "target_box", "target_cell"):
+    for key in ("joints", "joints_rad", "target_box", "target_cell", "camera"):
         out[key] = default_collate([b[key] for b in batch])
     for key in ("target_label", "n_blocks", "variant"):
         out[key] = torch.tensor([b[key] for b in batch], dtype=torch.long)
-    for key in ("boxes", "labels", "sample_id", "sentence"):
+    for key in ("boxes", "labels", "sample_id", "sentence", "background_id"):
         out[key] = [b[key] for b in batch]
     if "tokens" in batch[0]:
         seqs = [b["tokens"] for b in batch]

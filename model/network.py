@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import pickle
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Sequence
 
 import torch
@@ -13,12 +14,14 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
-from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead
+from torchvision.models.detection._utils import _box_loss
+from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead, RetinaNetRegressionHead
 from torchvision.ops import boxes as box_ops
 from torchvision.ops.feature_pyramid_network import LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from model.config import ModelConfig
+from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
 from model.visuomotor import VisuomotorHead
 from pipeline.common import InputError
@@ -84,15 +87,36 @@ def _last_block_per_stride(features: nn.Sequential, strides: Sequence[int]) -> d
     return {found[s][0]: (str(i), found[s][1]) for i, s in enumerate(strides)}
 
 
+GROUPS = 32  # GroupNorm groups (Wu & He 2018's default)
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm with 32 groups (fewer where the channels do not divide): batch-size independent."""
+    groups = GROUPS
+    while channels % groups:
+        groups //= 2
+    return nn.GroupNorm(groups, channels)
+
+
+def head_norm_layer(norm: str) -> partial | None:
+    """The norm layer of the detection heads: GroupNorm for norm='group', none otherwise (torchvision's
+    RetinaNet v1 heads)."""
+    return group_norm if norm == "group" else None
+
+
 def build_backbone(name: str, norm: str = "auto", trainable_layers: int = 5,
                    pretrained: str | os.PathLike | None = None, out_channels: int = 256) -> BackboneWithFPN:
     """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
-    (random init). norm 'auto': frozen BN with pretrained weights, trainable BN without."""
+    (random init). norm 'auto': frozen BN with pretrained weights, trainable BN without;
+    'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch)."""
     if norm == "auto":
         norm = "frozen" if pretrained else "batch"
+    if norm == "group" and name not in RESNETS:
+        raise ValueError(f"norm 'group' is available for ResNet backbones, not {name!r}")
     if name in RESNETS:
-        net = getattr(torchvision.models, name)(weights=None)
+        kwargs = {"norm_layer": group_norm} if norm == "group" else {}
+        net = getattr(torchvision.models, name)(weights=None, **kwargs)
         if pretrained:
             load_pretrained(net, pretrained)
         if norm == "frozen":
@@ -108,7 +132,8 @@ def build_backbone(name: str, norm: str = "auto", trainable_layers: int = 5,
         c3 = net.layer2[-1].conv1.in_channels
         channels = [c3, 2 * c3, 4 * c3]
         return BackboneWithFPN(net, {"layer2": "0", "layer3": "1", "layer4": "2"}, channels, out_channels,
-                               extra_blocks=LastLevelP6P7(channels[-1], out_channels))
+                               extra_blocks=LastLevelP6P7(channels[-1], out_channels),
+                               norm_layer=group_norm if norm == "group" else None)
     if name.startswith("mobilenet") or name == "densenet121":
         if trainable_layers != 5:
             raise ValueError(f"trainable_layers={trainable_layers}: only ResNet backbones can freeze stages")
@@ -134,6 +159,34 @@ def build_anchor_generator(sizes: Sequence[float], ratios: Sequence[float], scal
     )
 
 
+class SmoothL1RegressionHead(RetinaNetRegressionHead):
+    """torchvision's regression head with smooth L1 of a chosen beta (keras-retinanet: sigma 3,
+    i.e. beta 1/9; torchvision's smooth_l1 fixes beta at 1)."""
+
+    def __init__(self, in_channels: int, num_anchors: int, beta: float = 1.0 / 9.0,
+                 norm_layer: Any = None):
+        super().__init__(in_channels, num_anchors, norm_layer=norm_layer)
+        self._loss_type = "smooth_l1"
+        self.beta = float(beta)
+
+    def compute_loss(self, targets, head_outputs, anchors, matched_idxs):  # type: ignore[override]
+        losses = []
+        for t, reg, a, m in zip(targets, head_outputs["bbox_regression"], anchors, matched_idxs):
+            fg = torch.where(m >= 0)[0]
+            loss = _box_loss("smooth_l1", self.box_coder, a[fg], t["boxes"][m[fg]], reg[fg], {"beta": self.beta})
+            losses.append(loss / max(1, fg.numel()))
+        return sum(losses) / max(1, len(targets))
+
+
+def build_head(config: ModelConfig) -> RetinaNetHead:
+    """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1."""
+    norm_layer = head_norm_layer(config.norm)
+    head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer)
+    head.regression_head = SmoothL1RegressionHead(config.fpn_channels, config.anchors_per_location,
+                                                  config.smooth_l1_beta, norm_layer)
+    return head
+
+
 # ---------------------------------------------------------------------------------------------
 # The model
 
@@ -145,6 +198,7 @@ class LossWeights:
     reg: float = 1.0
     cls: float = 1.0
     vis: float = 1.0
+    ground: float = 0.0  # grounding loss of the grounded head (fusion 'grounded' only)
 
 
 class VisuomotorRetinaNet(RetinaNet):
@@ -177,7 +231,7 @@ class VisuomotorRetinaNet(RetinaNet):
 
     def set_loss_weights(self, weights: LossWeights) -> None:
         """Set the task weights; heads of tasks with weight 0 stop receiving gradients."""
-        if weights.reg < 0 or weights.cls < 0 or weights.vis < 0:
+        if min(weights.reg, weights.cls, weights.vis, weights.ground) < 0:
             raise ValueError(f"loss weights must be >= 0: {weights}")
         if weights.reg == weights.cls == weights.vis == 0:
             raise ValueError("all loss weights are 0: nothing to train")
@@ -198,9 +252,34 @@ class VisuomotorRetinaNet(RetinaNet):
                 matched.append(self.proposal_matcher(box_ops.box_iou(t["boxes"], anchors_per_image)))
         return matched
 
+    @property
+    def grounded(self) -> bool:
+        return isinstance(self.visuomotor, GroundedReachHead)
+
+    def reach(self, features: list[Tensor], anchors: list[Tensor] | None, regression: Tensor | None,
+              tokens: Tensor, token_mask: Tensor, camera: Tensor | None = None,
+              target_boxes: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """(normalised joints, grounding logits or None) from the pyramid and the sentence: the
+        visuomotor head on its own, so that one image's features serve several sentences."""
+        encoding, mask = self.language(tokens, token_mask)
+        if not self.grounded:
+            return self.visuomotor(features, encoding, mask, camera), None
+        if anchors is None:
+            raise ValueError("the grounded head needs the anchors")
+        if self.loss_weights.reg > 0 and regression is not None:
+            # the attended box comes from the trained box regression (no gradient into it)
+            boxes = torch.stack([self.box_coder.decode_single(r.detach(), a) for r, a in zip(regression, anchors)])
+        else:
+            boxes = torch.stack(anchors)
+        return self.visuomotor(features, encoding, mask, boxes, camera, target_boxes)
+
     def forward(self, images: Tensor | list[Tensor], tokens: Tensor | None = None,
                 token_mask: Tensor | None = None, targets: list[dict[str, Tensor]] | None = None,
-                joints: Tensor | None = None):
+                joints: Tensor | None = None, camera: Tensor | None = None,
+                target_boxes: Tensor | None = None, alt_tokens: Tensor | None = None,
+                alt_mask: Tensor | None = None):
+        """Training: (losses, joints). Eval: (detections, joints) or, with alt_tokens, (detections,
+        joints, joints for alt_tokens) from the same image features (the shuffled-sentence control)."""
         w = self.loss_weights
         detect = not self.training or w.reg > 0 or w.cls > 0
         reach = (not self.training and tokens is not None) or (self.training and w.vis > 0)
@@ -209,6 +288,8 @@ class VisuomotorRetinaNet(RetinaNet):
                 raise ValueError("training with a detection loss needs targets (boxes, labels)")
             if reach and (tokens is None or joints is None):
                 raise ValueError("training with the visuomotor loss needs tokens and joints")
+            if reach and self.grounded and w.ground > 0 and target_boxes is None:
+                raise ValueError("training the grounded head needs target_boxes")
             for i, t in enumerate(targets or []):
                 b = t["boxes"]
                 if b.dim() != 2 or b.shape[-1] != 4:
@@ -220,37 +301,51 @@ class VisuomotorRetinaNet(RetinaNet):
         original_sizes = [(int(img.shape[-2]), int(img.shape[-1])) for img in images]
         image_list, targets = self.transform(list(images), targets if self.training else None)
         features = list(self.backbone(image_list.tensors).values())
-
-        joints_pred = None
-        if reach:
-            encoding, mask = self.language(tokens, token_mask)
-            joints_pred = self.visuomotor(features, encoding, mask)
+        anchors = self.anchor_generator(image_list, features) if (detect or (reach and self.grounded)) else None
 
         if self.training:
             losses: dict[str, Tensor] = {}
+            outputs: dict[str, Tensor] = {}
+            if w.cls > 0:
+                outputs["cls_logits"] = self.head.classification_head(features)
+            if w.reg > 0:
+                outputs["bbox_regression"] = self.head.regression_head(features)
             if detect:
-                anchors = self.anchor_generator(image_list, features)
                 matched = self.match(targets, anchors)
-                outputs: dict[str, Tensor] = {}
                 if w.cls > 0:
-                    outputs["cls_logits"] = self.head.classification_head(features)
                     losses["cls"] = self.head.classification_head.compute_loss(targets, outputs, matched)
                 if w.reg > 0:
-                    outputs["bbox_regression"] = self.head.regression_head(features)
                     losses["reg"] = self.head.regression_head.compute_loss(targets, outputs, anchors, matched)
+            joints_pred = None
             if reach:
+                joints_pred, logits = self.reach(features, anchors, outputs.get("bbox_regression"), tokens,
+                                                 token_mask, camera, target_boxes)
                 losses["vis"] = self.visuomotor.compute_loss(joints_pred, joints)
-            weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis}
+                if logits is not None and w.ground > 0:
+                    losses["ground"] = self.visuomotor.grounding_loss(logits, anchors, target_boxes)
+                if self.grounded and target_boxes is not None:
+                    replay = self.visuomotor.replay_loss(target_boxes, camera, joints)
+                    if replay is not None:
+                        losses["replay"] = replay
+            weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis}
             losses["total"] = sum(weight[k] * v for k, v in losses.items())
             return losses, joints_pred
 
         head_outputs = self.head(features)
-        anchors = self.anchor_generator(image_list, features)
+        joints_pred = joints_alt = None
+        if reach:
+            joints_pred, _ = self.reach(features, anchors, head_outputs["bbox_regression"], tokens, token_mask, camera)
+            if alt_tokens is not None:
+                alt_mask = alt_tokens != 0 if alt_mask is None else alt_mask
+                joints_alt, _ = self.reach(features, anchors, head_outputs["bbox_regression"], alt_tokens, alt_mask,
+                                           camera)
         per_level = [x.size(2) * x.size(3) * self.anchor_generator.num_anchors_per_location()[0] for x in features]
         split_outputs = {k: list(v.split(per_level, dim=1)) for k, v in head_outputs.items()}
         split_anchors = [list(a.split(per_level)) for a in anchors]
         detections = self.postprocess_detections(split_outputs, split_anchors, image_list.image_sizes)
         detections = self.transform.postprocess(detections, image_list.image_sizes, original_sizes)
+        if alt_tokens is not None:
+            return detections, joints_pred, joints_alt
         return detections, joints_pred
 
 
@@ -260,17 +355,28 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
                               config.fpn_channels)
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
     a = config.anchors_per_location
-    head = RetinaNetHead(config.fpn_channels, a, config.num_classes)
-    head.regression_head._loss_type = "smooth_l1"  # the paper's SL1 (torchvision's default is L1)
+    head = build_head(config)
     language = LanguageEncoder(config.vocab_size, config.max_tokens, config.d_model, config.heads,
                                config.layers, config.ff_dim, config.dropout)
-    visuomotor = VisuomotorHead(config.level_shapes(), config.fpn_channels, a, config.d_model,
-                                config.max_tokens, config.visual_nodes, config.semantic_nodes,
-                                config.hidden, config.joints, config.fusion, config.pooled_size)
+    visuomotor: nn.Module
+    if config.fusion == "grounded":
+        visuomotor = GroundedReachHead(config.fpn_channels, a, config.d_model, config.input_size, config.image_size,
+                                       hidden=config.hidden, joints=config.joints, camera=config.camera,
+                                       square_size=config.square_size, block_size=config.block_size,
+                                       levels=config.levels, teacher_forcing=config.teacher_forcing,
+                                       feature_dim=config.feature_dim, replay=config.replay,
+                                       replay_batch=config.replay_batch,
+                                       norm_layer=head_norm_layer(config.norm))
+    else:
+        visuomotor = VisuomotorHead(config.level_shapes(), config.fpn_channels, a, config.d_model,
+                                    config.max_tokens, config.visual_nodes, config.semantic_nodes,
+                                    config.hidden, config.joints, config.fusion, config.pooled_size,
+                                    camera=config.camera, norm_layer=head_norm_layer(config.norm))
     return VisuomotorRetinaNet(
         backbone, config.num_classes, language, visuomotor, anchors, head,
         input_size=config.input_size, size_divisible=config.size_divisible,
-        loss_weights=LossWeights(config.loss_reg, config.loss_cls, config.loss_vis),
+        loss_weights=LossWeights(config.loss_reg, config.loss_cls, config.loss_vis,
+                                 config.loss_ground if config.fusion == "grounded" else 0.0),
         class_names=config.class_names, score_thresh=config.score_thresh,
         nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
         topk_candidates=config.topk_candidates,
@@ -281,8 +387,7 @@ def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
     """A plain torchvision RetinaNet with the same backbone, anchors and input size (benchmarks)."""
     backbone = build_backbone(config.backbone, config.norm, config.trainable_layers, None, config.fpn_channels)
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
-    head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes)
-    head.regression_head._loss_type = "smooth_l1"
+    head = build_head(config)
     w, h = config.input_size
     return RetinaNet(backbone, config.num_classes, min_size=h, max_size=max(w, h), anchor_generator=anchors,
                      head=head, fixed_size=(w, h), size_divisible=config.size_divisible)

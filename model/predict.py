@@ -55,25 +55,63 @@ class Prediction:
         return None if self.joints_rad is None else np.degrees(self.joints_rad)
 
 
-def load_image(path: str | os.PathLike) -> np.ndarray:
-    """RGB uint8 (H, W, 3) from an image file (any format OpenCV reads)."""
+def load_image(path: str | os.PathLike, notes: list[str] | None = None) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from an image file (any format OpenCV reads). A greyscale image gets
+    its grey copied to R, G and B, an alpha channel is dropped and 16-bit levels are scaled to 8
+    bits; each such step is appended to `notes` when given (the model saw 8-bit colour only)."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    notes = [] if notes is None else notes
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(path, "image", "cannot be read as an image")
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+        notes.append("16-bit levels scaled to 8 bits")
+    elif img.dtype != np.uint8:
+        raise InputError(path, "image", f"pixel type {img.dtype} (need 8- or 16-bit levels)")
+    if img.ndim == 2 or img.shape[2] == 1:
+        notes.append("greyscale: its grey copied to R, G and B (the model was trained on colour "
+                     "images; colours cannot be told apart)")
+        return cv2.cvtColor(img.reshape(img.shape[:2]), cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        notes.append("alpha channel dropped")
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    if img.shape[2] != 3:
+        raise InputError(path, "image", f"{img.shape[2]} channels (need 1, 3 or 4)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def to_input(image_rgb: np.ndarray, input_size: Sequence[int]) -> torch.Tensor:
+def to_input(image_rgb: np.ndarray, input_size: Sequence[int], notes: list[str] | None = None,
+             max_aspect_factor: float = 1.5, min_side_fraction: float = 0.25) -> torch.Tensor:
     """RGB uint8 (H, W, 3) -> FloatTensor [3, h, w] in [0, 1] at the model's input size (area
-    resampling, as the shard loader)."""
+    resampling, as the shard loader). Refuses (ValueError) an image whose aspect ratio is more
+    than `max_aspect_factor` off the input's, or with a side below `min_side_fraction` of it (an
+    upscaled thumbnail shows no blocks); appends what was done to `notes` when given (a changed
+    aspect ratio stretches the image, which the model never saw)."""
     import cv2
 
     w, h = int(input_size[0]), int(input_size[1])
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(f"expected an RGB image (H, W, 3), got shape {image_rgb.shape}")
-    if (image_rgb.shape[1], image_rgb.shape[0]) != (w, h):
+    iw, ih = image_rgb.shape[1], image_rgb.shape[0]
+    if (iw, ih) != (w, h):
+        got, want = iw / ih, w / h
+        off = max(got, want) / min(got, want)
+        if iw < min_side_fraction * w or ih < min_side_fraction * h:
+            raise ValueError(f"image {iw} x {ih} is too small for the model's {w} x {h} input "
+                             f"(at least {int(np.ceil(min_side_fraction * w))} x "
+                             f"{int(np.ceil(min_side_fraction * h))})")
+        if off > max_aspect_factor:
+            raise ValueError(f"image {iw} x {ih} (aspect {got:.2f}) is too far from the model's {w} x {h} "
+                             f"(aspect {want:.2f}) to be stretched; crop it to about {want:.2f}:1 first")
+        how = "upscaled" if iw < w or ih < h else "resized"
+        text = f"{how} from {iw} x {ih} to the model's {w} x {h}"
+        if off > 1.02:
+            text += (f", stretched from aspect {got:.2f} to {want:.2f}: blocks look distorted and "
+                     f"the predictions are less reliable (crop to {want:.2f}:1 to avoid it)")
+        if notes is not None:
+            notes.append(text)
         image_rgb = cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA)
     return torch.from_numpy(np.ascontiguousarray(image_rgb)).permute(2, 0, 1).float().div_(255.0)
 
@@ -86,10 +124,9 @@ def joint_limits_of(model: Any) -> tuple[tuple[str, ...], np.ndarray, np.ndarray
     return tuple(lim["names"]), np.asarray(lim["lower"], float), np.asarray(lim["upper"], float)
 
 
-def project_board_points(calibration: Mapping[str, Any], points_board: np.ndarray,
-                         image_size: Sequence[int]) -> np.ndarray:
-    """Board-frame points (..., 3) -> pixels (..., 2) of an image of `image_size` (w, h) made by
-    resizing the calibrated, undistorted photo (K scaled per axis as pipeline.ar_render does)."""
+def scaled_camera(calibration: Mapping[str, Any], image_size: Sequence[int]) -> dict[str, np.ndarray]:
+    """{K, R, t} of an image of `image_size` (w, h) made by resizing the calibrated, undistorted
+    photo (K scaled per axis as pipeline.ar_render does; R, t board -> OpenCV camera)."""
     import cv2
 
     K = np.asarray(calibration["K"], float)
@@ -101,8 +138,16 @@ def project_board_points(calibration: Mapping[str, Any], points_board: np.ndarra
     K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5  # pixel centres preserved as cv2.resize maps them
     K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     R = cv2.Rodrigues(np.asarray(calibration["rvec"], float).reshape(3, 1))[0]
-    p = np.asarray(points_board, float) @ R.T + np.asarray(calibration["tvec"], float).ravel()
-    uv = p @ K2.T
+    return {"K": K2, "R": R, "t": np.asarray(calibration["tvec"], float).ravel()}
+
+
+def project_board_points(calibration: Mapping[str, Any], points_board: np.ndarray,
+                         image_size: Sequence[int]) -> np.ndarray:
+    """Board-frame points (..., 3) -> pixels (..., 2) of an image of `image_size` (w, h) made by
+    resizing the calibrated, undistorted photo."""
+    cam = scaled_camera(calibration, image_size)
+    p = np.asarray(points_board, float) @ cam["R"].T + cam["t"]
+    uv = p @ cam["K"].T
     return uv[..., :2] / uv[..., 2:3]
 
 
@@ -173,7 +218,15 @@ def predict(model: Any, image_rgb: np.ndarray, text: str, score_threshold: float
     W, H = model.config.input_size
     x = to_input(image_rgb, (W, H)).to(device)
     tokens, mask = encode(model.tokenizer, [text])
-    dets, joints = model([x], tokens.to(device), mask.to(device))
+    camera = None
+    if getattr(model.config, "camera", False):
+        if calibration is None:
+            raise ValueError("this model takes the camera of the image: pass its calibration (--calibration)")
+        from model.data import camera_vector
+
+        cam = camera_vector(scaled_camera(calibration, model.config.image_size))
+        camera = torch.from_numpy(cam)[None].to(device)
+    dets, joints = model([x], tokens.to(device), mask.to(device), camera=camera)
     d = dets[0]
     keep = d["scores"] >= score_threshold
     sx, sy = image_rgb.shape[1] / W, image_rgb.shape[0] / H
@@ -265,9 +318,23 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from model.checkpoint import load
 
+    notes: list[str] = []
     try:
         model = load(a.checkpoint, a.device)
-        image = load_image(a.image)
+        image = load_image(a.image, notes)
+        to_input(image, model.config.input_size, notes)  # refuses what it cannot use; says what it does
+        for note in notes:
+            print(f"note: {a.image}: {note}", file=sys.stderr)
+        from model.vocab import Tokenizer
+
+        words = Tokenizer.split(a.text)
+        unknown = [w for w in words if w not in model.tokenizer.stoi]
+        if words and 2 * len(unknown) > len(words):  # the model would read little but <unk> tokens
+            shown = ", ".join(repr(w) for w in list(dict.fromkeys(unknown))[:8])
+            print(f"warning: {len(unknown)} of {len(words)} words are not in the model's vocabulary "
+                  f"({shown}{', ...' if len(set(unknown)) > 8 else ''}): the sentence can hardly name a "
+                  f"block (the vocabulary holds the {len(model.tokenizer) - 2} words of the training "
+                  f"sentences)", file=sys.stderr)
         calib = board = None
         if a.calibration:
             from pipeline.board import Board

@@ -7,6 +7,11 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 from torchvision.models.detection.retinanet import RetinaNetRegressionHead
 
+from model.grounding import CAMERA_FEATURES, glorot_
+
+# Rough scale of each camera number (pixels, rotation, metres), so that they enter near unit size.
+CAMERA_SCALE = (1000.0,) * 4 + (1.0,) * 9 + (0.5,) * 3
+
 
 class VisuomotorHead(nn.Module):
     """Owns the visual-node subnet, the semantic-node layer, the fusion MLP and the MSE loss.
@@ -20,7 +25,8 @@ class VisuomotorHead(nn.Module):
     def __init__(self, level_shapes: list[tuple[int, int]], in_channels: int, num_anchors: int,
                  d_model: int, max_tokens: int, visual_nodes: int = 4, semantic_nodes: int = 4,
                  hidden: tuple[int, ...] = (900, 900), joints: int = 6, fusion: str = "paper",
-                 pooled_size: tuple[int, int] = (9, 16)):
+                 pooled_size: tuple[int, int] = (9, 16), camera: bool = False,
+                 norm_layer: nn.Module | None = None):
         super().__init__()
         if fusion not in ("paper", "pooled"):
             raise ValueError(f"fusion={fusion!r}: expected 'paper' or 'pooled'")
@@ -29,7 +35,7 @@ class VisuomotorHead(nn.Module):
             level_shapes = [(min(h, pooled_size[0]), min(w, pooled_size[1])) for h, w in level_shapes]
         self.level_shapes = [tuple(s) for s in level_shapes]
         # "A conv subnet like the regression subnet": torchvision's, with visual_nodes outputs.
-        self.visual = RetinaNetRegressionHead(in_channels, num_anchors)
+        self.visual = RetinaNetRegressionHead(in_channels, num_anchors, norm_layer=norm_layer)
         if visual_nodes != 4:
             out = nn.Conv2d(in_channels, num_anchors * visual_nodes, 3, padding=1)
             nn.init.normal_(out.weight, std=0.01)
@@ -39,14 +45,16 @@ class VisuomotorHead(nn.Module):
         self.semantic = nn.Linear(d_model, semantic_nodes)
         n_visual = sum(h * w for h, w in self.level_shapes) * num_anchors * visual_nodes
         n_semantic = max_tokens * semantic_nodes
-        self.in_features = n_visual + n_semantic
+        self.camera = camera
+        self.in_features = n_visual + n_semantic + (CAMERA_FEATURES if camera else 0)
+        self.register_buffer("camera_scale", torch.tensor(CAMERA_SCALE), persistent=False)
         layers: list[nn.Module] = []
         width = self.in_features
         for units in hidden:
             layers += [nn.Linear(width, units), nn.Sigmoid()]
             width = units
         layers += [nn.Linear(width, joints), nn.Sigmoid()]
-        self.mlp = nn.Sequential(*layers)
+        self.mlp = glorot_(nn.Sequential(*layers))  # Glorot-uniform, zero bias: the original's init
 
     def visual_features(self, features: list[Tensor]) -> Tensor:
         """[B, n_visual]: the subnet's nodes of every anchor, flattened over all levels."""
@@ -67,11 +75,17 @@ class VisuomotorHead(nn.Module):
         b, _, h, w = x.shape
         return x.view(b, -1, self.visual_nodes, h, w).permute(0, 3, 4, 1, 2).reshape(b, -1, self.visual_nodes)
 
-    def forward(self, features: list[Tensor], encoding: Tensor, mask: Tensor) -> Tensor:
-        """Normalised joints [B, joints] in (0, 1) from the pyramid and the sentence encoding."""
+    def forward(self, features: list[Tensor], encoding: Tensor, mask: Tensor,
+                camera: Tensor | None = None) -> Tensor:
+        """Normalised joints [B, joints] in (0, 1) from the pyramid and the sentence encoding
+        (and the camera, for camera=True)."""
         semantic = self.semantic(encoding) * mask[..., None]  # padding contributes nothing
-        x = torch.cat([self.visual_features(features), semantic.flatten(1)], dim=1)
-        return self.mlp(x)
+        parts = [self.visual_features(features), semantic.flatten(1)]
+        if self.camera:
+            if camera is None:
+                raise ValueError("this model takes the camera (fx, fy, cx, cy, R, t) of every image")
+            parts.append(camera / self.camera_scale)
+        return self.mlp(torch.cat(parts, dim=1))
 
     @staticmethod
     def compute_loss(joints_pred: Tensor, joints_true: Tensor) -> Tensor:

@@ -12,7 +12,8 @@ size are resized to 1920 x 1080 (views by the same factor); anything else is an 
 
 Outputs: data/backgrounds/<id>.png, data/backgrounds/views/*.png + views.json (the list
 `calibrate` uses), data/backgrounds/truth/<id>.json and truth/views/*.json (synthetic only),
-data/backgrounds/manifest.json.
+data/backgrounds/manifest.json, data/backgrounds/sources.json (id -> the file it came from, or
+"synthetic": `calibrate` names the user's file in its messages).
 """
 from __future__ import annotations
 
@@ -71,9 +72,11 @@ def import_photos(folder: Path, ids: Sequence[str], out: Path) -> dict[str, Any]
     if not folder.is_dir():
         raise InputError(folder, "backgrounds.source", "folder does not exist")
     notes: dict[str, str] = {}
+    sources: dict[str, str] = {}
     for bg_id in tqdm(ids, desc="import photos"):
         path = find_photo(folder, bg_id)
         img, note = load_photo(path)
+        sources[bg_id] = str(path)
         if note:
             notes[bg_id] = note
         write_bytes(out / f"{bg_id}.png", encode_png(img))
@@ -96,7 +99,13 @@ def import_photos(folder: Path, ids: Sequence[str], out: Path) -> dict[str, Any]
         origin = "no views folder: the photos themselves serve as calibration views (intrinsics shared by all)"
     log.info("views: %s", origin)
     write_json(out / "views" / "views.json", {"views": views, "origin": origin})
+    write_sources(out, sources)
     return {"source": str(folder), "ids": list(ids), "views": len(views), "views_origin": origin, "resized": notes}
+
+
+def write_sources(out: Path, sources: dict[str, str]) -> None:
+    """out/sources.json: each id's original file (or "synthetic"), for later stages' messages."""
+    write_json(out / "sources.json", sources)
 
 
 def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
@@ -136,6 +145,7 @@ def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
     finally:
         renderer.close()
     origin = f"{len(views)} synthetic calibration views of the same camera"
+    write_sources(out, {bg_id: "synthetic" for bg_id in ids})
     write_json(out / "views" / "views.json", {"views": views, "origin": origin})
     return {"source": "synthetic", "ids": ids, "views": len(views), "views_origin": origin, "scenes": kinds}
 

@@ -30,11 +30,26 @@ from tqdm import tqdm
 
 from pipeline import calibration as cal
 from pipeline.board import Board
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_bytes, write_json
+from pipeline.common import (InputError, Stopwatch, get_logger, load_params, remove_stale_temps, write_bytes,
+                             write_json)
 
 BACKGROUNDS = Path("data/backgrounds")
 OUT = Path("data/calibration")
 log = get_logger("calibrate")
+
+
+def photo_label(bg_id: str, backgrounds: Path = BACKGROUNDS) -> str:
+    """How a message names photo `bg_id`: the user's file it was copied from (backgrounds'
+    sources.json: id -> original file or "synthetic") beside its copy in data/backgrounds/, or
+    the copy alone (synthetic photos; no sources.json). Only messages read it, so it is no dep."""
+    copy = backgrounds / f"{bg_id}.png"
+    try:
+        source = json.loads((backgrounds / "sources.json").read_text()).get(bg_id)
+    except (OSError, ValueError, AttributeError):
+        source = None
+    if not source or source == "synthetic":
+        return str(copy)
+    return f"{source} (copied to {copy})"
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -80,8 +95,8 @@ def shared_intrinsics(cfg: dict[str, Any], board: Board, image_size: tuple[int, 
 
 def calibrate_one(bg_id: str, intr: cal.Intrinsics, board: Board, cfg: dict[str, Any]) -> dict[str, Any]:
     """Calibrate data/backgrounds/<id>.png and write data/calibration/<id>.json and .png."""
-    path = BACKGROUNDS / f"{bg_id}.png"
-    img = read_image(path)
+    img = read_image(BACKGROUNDS / f"{bg_id}.png")
+    path = photo_label(bg_id)  # errors name the user's photo (inputs/photos/...) when there is one
     pnp = cfg.get("pnp", {})
     try:
         record, und, orient = cal.calibrate_photo(
@@ -141,6 +156,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_contact_sheet(args.contact_sheet, ids, set(bg["val"]), board)
         return
     log.info("read params.yaml: %d ids, intrinsics=%s", len(ids), cfg.get("intrinsics", "views"))
+    for stale in remove_stale_temps(OUT, [f"{i}{ext}" for i in ids for ext in (".json", ".png")], legacy=True):
+        log.info("removed %s, left by an interrupted run", stale)
     first = read_image(BACKGROUNDS / f"{ids[0]}.png")
     intr = shared_intrinsics(cfg, board, (first.shape[1], first.shape[0]))
     for bg_id in tqdm(ids, desc="calibrate", disable=len(ids) == 1):

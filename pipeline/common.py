@@ -6,10 +6,11 @@ import hashlib
 import json
 import logging
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -17,12 +18,37 @@ import yaml
 PARAMS_FILE = Path("params.yaml")
 
 
+def quote(value: object, limit: int = 80) -> str:
+    """repr() of a value for a message, cut to its first `limit` characters when longer (with the
+    full length said), so that an error line stays readable whatever the input holds."""
+    text = str(value)
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text):,} characters)"
+
+
+def shorten(text: str, limit: int) -> str:
+    """`text` cut in the middle when longer than `limit`: its start and its end (where messages
+    put their advice) stay, with how much was left out."""
+    if len(text) <= limit:
+        return text
+    head, tail = (limit * 2) // 3, limit // 3
+    return f"{text[:head]} [... {len(text) - head - tail:,} characters ...] {text[-tail:]}"
+
+
 class InputError(ValueError):
-    """Bad input: names the file, the element within it and the reason."""
+    """Bad input: names the file, the element within it and the reason.
+
+    The message is one short line: an element longer than 120 characters or a reason longer than
+    400 is cut in the middle (`shorten`); the attributes keep the full texts. Quote long values
+    with `quote()`."""
+
+    ELEMENT_LIMIT, REASON_LIMIT = 120, 400
 
     def __init__(self, file: str | os.PathLike, element: str, reason: str):
-        self.file, self.element, self.reason = str(file), element, reason
-        super().__init__(f"{file}: {element}: {reason}")
+        self.file, self.element, self.reason = str(file), str(element), str(reason)
+        super().__init__(f"{file}: {shorten(self.element, self.ELEMENT_LIMIT)}: "
+                         f"{shorten(self.reason, self.REASON_LIMIT)}")
 
 
 def load_params(path: str | os.PathLike = PARAMS_FILE) -> dict[str, Any]:
@@ -46,12 +72,86 @@ def rng_for(seed: int, *keys: object) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(words.tolist())))
 
 
+# Temporary files of atomic writes. Inside a DVC project (a folder with .dvc/ above the target)
+# they go to .dvc/tmp/atomic/, where neither DVC's hashing of outputs and dependencies nor git
+# sees them, on the project's filesystem so that the final os.replace stays atomic; elsewhere (or
+# when that folder is on another device) beside the target, hidden. Their names carry the writer's
+# process id: a file whose writer is gone (killed mid-write) is removed by the next atomic write
+# into the same folder and by `remove_stale_temps` (the stages call it on their output folders).
+TEMP_SUBDIR = Path(".dvc") / "tmp" / "atomic"
+_TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[a-z0-9_]{8}\.tmp$")  # mkstemp: 8 random
+_LEGACY_TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")  # before the process id
+
+
+def temp_dir_for(path: str | os.PathLike) -> Path:
+    """Where the temporary file of an atomic write of `path` goes (see TEMP_SUBDIR)."""
+    parent = Path(path).absolute().parent
+    for folder in (parent, *parent.parents):
+        if (folder / ".dvc").is_dir():
+            tmp_dir = folder / TEMP_SUBDIR
+            try:
+                tmp_dir.mkdir(parents=True, exist_ok=True)
+                parent.mkdir(parents=True, exist_ok=True)
+                if os.stat(tmp_dir).st_dev == os.stat(parent).st_dev:
+                    return tmp_dir
+            except OSError:
+                pass
+            break
+    return parent
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def remove_stale_temps(folder: str | os.PathLike, names: Iterable[str] | None = None,
+                       legacy: bool = False) -> list[Path]:
+    """Delete the temporary files of atomic writes in `folder` whose writer no longer runs; only
+    those for the target file names in `names` when given; with `legacy`, also those of the
+    older format without a process id (beside the target, by any writer: call it only on a
+    stage's own output folder). Returns what was deleted."""
+    folder = Path(folder)
+    wanted = None if names is None else set(names)
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _TEMP_NAME.match(entry.name) or (_LEGACY_TEMP_NAME.match(entry.name) if legacy else None)
+        if m is None or (wanted is not None and m["name"] not in wanted):
+            continue
+        if "pid" in m.re.groupindex and _pid_alive(int(m["pid"])):
+            continue
+        try:
+            if entry.is_dir(follow_symlinks=False):
+                continue
+            os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            pass
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    """Yield a temporary path for `path`; rename it onto `path` only if the block succeeds.
+
+    The temporary file lives in `temp_dir_for(path)` (not inside a DVC output folder) and never
+    outlives the block; one left by a killed writer is removed by the next atomic write there."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp_dir = temp_dir_for(path)
+    remove_stale_temps(tmp_dir)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=tmp_dir)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

@@ -10,8 +10,8 @@ from typing import Any
 
 import pandas as pd
 
-from pipeline.common import Stopwatch, get_logger, load_params, write_parquet, write_text
-from pipeline.etr_format import Treebank, moved_block, read_treebank
+from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_parquet, write_text
+from pipeline.etr_format import Treebank, discard_summary, moved_block, moved_to, read_treebank
 from pipeline.etr_generator import GeneratorParams, generate, write_treebank
 from pipeline.samples import build_samples
 
@@ -20,15 +20,17 @@ log = get_logger("etr")
 
 
 def treebank_tables(tb: Treebank) -> dict[str, pd.DataFrame]:
-    """The accepted treebank as the tables of DESIGN.md (plus scenes and commands)."""
+    """The accepted treebank as the tables of DESIGN.md (plus scenes and commands). `layouts` holds
+    every layout of a kept scene, before and after; commands (and so samples) only before ones."""
     layouts = pd.DataFrame(
         [(lay.id, i, b.shape, b.color, b.x, b.y, b.z)
          for lay in sorted(tb.layouts.values(), key=lambda l: l.id) for i, b in enumerate(lay.blocks)],
         columns=["layout_id", "block_id", "shape", "color", "x", "y", "z"])
     scene_rows = []
     for s in sorted(tb.scenes.values(), key=lambda s: s.id):
-        target, _ = moved_block(tb.layouts[s.before], tb.layouts[s.after])
-        dest = tb.layouts[s.after].blocks[target]
+        before, after = tb.layouts[s.before], tb.layouts[s.after]
+        target, _ = moved_block(before, after)
+        dest = moved_to(before, after)
         scene_rows.append((s.id, s.before, s.after, target, dest.x, dest.y, dest.z))
     scenes = pd.DataFrame(scene_rows, columns=["scene_id", "before_layout_id", "after_layout_id",
                                                "target_block_id", "to_x", "to_y", "to_z"])
@@ -53,10 +55,14 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
         write_treebank(source, layouts, scenes, commands, comments)
         log.info("generated an ETR treebank: %d layouts, %d scenes, %d commands, %d annotated -> %s",
                  len(layouts), len(scenes), len(commands), len(comments), source)
-    tb = read_treebank(source, discard_commented=bool(etr["discard_commented"]))
+    tb = read_treebank(source, discard_commented=bool(etr["discard_commented"]),
+                       max_words=int(etr.get("max_words") or 0) or None)
     tables = treebank_tables(tb)
     if tables["commands"].empty:
-        raise ValueError(f"{source}: no usable command left after discarding (see the log)")
+        write_text(out / "discarded.csv", tables["discarded"].to_csv(index=False))
+        raise InputError(source, "commands", "no usable command left after discarding: "
+                         f"{discard_summary(tb)} (each item with its reason: {out / 'discarded.csv'})")
+    log.info("%s", discard_summary(tb))
     bg = params["backgrounds"]
     tables["samples"] = build_samples(tables["commands"], list(bg["ids"]), list(bg["val"]),
                                       int(params["seed"]), int(params.get("subset", 0)))
@@ -69,10 +75,15 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
 def main() -> None:
     clock = Stopwatch()
     params = load_params()
-    tables = run(params)
+    try:
+        tables = run(params)
+    except InputError as e:  # bad input: the message names file, item and reason; no traceback
+        log.error("%s", e)
+        raise SystemExit(1) from None
     d = tables["discarded"]
-    log.info("read %s: kept %d layouts, %d scenes, %d commands; discarded %d layouts, %d scenes, "
-             "%d commands (reasons in %s)", params["etr"]["source"], tables["layouts"].layout_id.nunique(),
+    log.info("read %s: kept %d layouts (%d start a scene), %d scenes, %d commands; discarded %d layouts, "
+             "%d scenes, %d commands (reasons in %s)", params["etr"]["source"],
+             tables["layouts"].layout_id.nunique(), tables["scenes"].before_layout_id.nunique(),
              len(tables["scenes"]), len(tables["commands"]), (d.kind == "layout").sum(),
              (d.kind == "scene").sum(), (d.kind == "command").sum(), OUT / "discarded.csv")
     s = tables["samples"]

@@ -3,13 +3,15 @@ and the writer the built-in generator uses.
 
 Structural faults (a missing file, malformed XML, a zip without layouts.xml, a wrong root element)
 raise `InputError`. Item faults (a bad block, a scene pointing nowhere, ...) discard that item and
-record a `Discard` with the reason; nothing is dropped silently.
+record a `Discard` with the reason; nothing is dropped silently. A layout is kept while a kept
+scene needs it (as its before or its after layout); only before layouts start samples.
 """
 from __future__ import annotations
 
 import io
 import re
 import zipfile
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,12 +19,13 @@ from typing import Iterable
 from xml.etree import ElementTree as ET
 
 from pipeline.blocks import COLOURS, SHAPES
-from pipeline.common import InputError
+from pipeline.common import InputError, quote
 
 REQUIRED_FILES = ("layouts.xml", "scenes.xml", "commands.xml")
 OPTIONAL_FILES = ("comments.xml",)
 BOARD_CELLS = 8
-POSITION_RE = re.compile(r"^-?\d+ -?\d+ -?\d+$")
+POSITION_RE = re.compile(r"-?[0-9]+ -?[0-9]+ -?[0-9]+")  # whole text (fullmatch), ASCII digits
+ID_RANGE = (-(2**63), 2**63)  # ids are stored as int64
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,30 @@ class Treebank:
     comments: dict[int, str] = field(default_factory=dict)  # command id -> annotation
     discarded: list[Discard] = field(default_factory=list)
 
+    def start_layouts(self) -> list[int]:
+        """Ids of the layouts that start a kept scene (the layouts of the samples), sorted."""
+        return sorted({s.before for s in self.scenes.values()})
+
+
+def reason_class(reason: str) -> str:
+    """A discard reason without its particulars (ids, quoted values, comment text), for counts."""
+    if reason.startswith("annotated as faulty in comments.xml"):
+        return "annotated as faulty in comments.xml"
+    reason = re.sub(r"'[^']*'|\"[^\"]*\"", "'...'", reason)
+    return re.sub(r"-?\d+", "N", reason)
+
+
+def discard_summary(tb: Treebank) -> str:
+    """What was read and what was discarded, counted by kind and reason class, in one line."""
+    kinds = ("layout", "scene", "command")
+    kept = {"layout": len(tb.layouts), "scene": len(tb.scenes), "command": len(tb.commands)}
+    by_kind = {k: Counter(reason_class(d.reason) for d in tb.discarded if d.kind == k) for k in kinds}
+    count = lambda n, kind: f"{n} {kind}{'' if n == 1 else 's'}"
+    read = ", ".join(count(kept[k] + sum(by_kind[k].values()), k) for k in kinds)
+    parts = [f"{count(sum(c.values()), k)} ({'; '.join(f'{n} x {r}' for r, n in c.most_common())})"
+             for k, c in by_kind.items() if c]
+    return f"read {read}; discarded " + (", ".join(parts) if parts else "nothing")
+
 
 # ---------------------------------------------------------------------------------------------
 # Validation of one layout (also used by the generator's tests)
@@ -124,6 +151,16 @@ def moved_block(before: Layout, after: Layout) -> tuple[int | None, str]:
     return index, ""
 
 
+def moved_to(before: Layout, after: Layout) -> Block:
+    """The moved block as it stands in `after` (a layout may list its blocks in another order)."""
+    key = lambda b: (b.shape, b.color, b.x, b.y, b.z)
+    new = Counter(map(key, after.blocks)) - Counter(map(key, before.blocks))
+    if sum(new.values()) != 1:
+        raise ValueError(f"layouts {before.id} and {after.id} do not differ by one moved block")
+    (cell,) = new
+    return next(b for b in after.blocks if key(b) == cell)
+
+
 # ---------------------------------------------------------------------------------------------
 # Reading
 
@@ -139,7 +176,11 @@ class _Source:
         if self.path.is_file():
             if not zipfile.is_zipfile(self.path):
                 raise InputError(self.path, "treebank", "not a folder and not a zip archive")
-            with zipfile.ZipFile(self.path) as zf:
+            try:
+                zf = zipfile.ZipFile(self.path)
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+                raise InputError(self.path, "treebank", f"unreadable zip archive: {e}") from None
+            with zf:
                 for name in zf.namelist():
                     base = name.rsplit("/", 1)[-1]
                     if base in REQUIRED_FILES + OPTIONAL_FILES:
@@ -163,12 +204,17 @@ class _Source:
             kind = "folder" if self.path.is_dir() else "zip archive"
             raise InputError(self.label(name), name, f"missing from the treebank {kind} {self.path}")
         if self.path.is_dir():
-            return (self.path / name).read_bytes()
-        with zipfile.ZipFile(self.path) as zf:
             try:
+                return (self.path / name).read_bytes()
+            except OSError as e:
+                raise InputError(self.label(name), name, f"cannot be read: {e}") from None
+        try:
+            with zipfile.ZipFile(self.path) as zf:
                 return zf.read(self._zip_names[name])
-            except (zipfile.BadZipFile, OSError) as e:
-                raise InputError(self.label(name), name, f"cannot be read from the archive: {e}")
+        # a damaged member fails with any of these (CRC, deflate stream, truncation, encryption)
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError,
+                ValueError) as e:
+            raise InputError(self.label(name), name, f"cannot be read from the archive: {e}") from None
 
 
 def _parse(src: _Source, name: str, root_tag: str) -> ET.Element:
@@ -178,7 +224,9 @@ def _parse(src: _Source, name: str, root_tag: str) -> ET.Element:
     except ET.ParseError as e:
         line, col = e.position
         raise InputError(src.label(name), f"line {line}, column {col}",
-                         f"malformed or truncated XML ({e.msg if hasattr(e, 'msg') else e})")
+                         f"malformed or truncated XML ({e.msg if hasattr(e, 'msg') else e})") from None
+    except (ValueError, LookupError) as e:  # e.g. an encoding Python cannot decode
+        raise InputError(src.label(name), "XML declaration", f"cannot be decoded: {e}") from None
     if root.tag != root_tag:
         raise InputError(src.label(name), f"<{root.tag}>", f"root element must be <{root_tag}>")
     return root
@@ -189,16 +237,19 @@ def _int_attr(el: ET.Element, attr: str) -> int:
     if text is None:
         raise ValueError(f"missing attribute {attr!r}")
     try:
-        return int(text.strip())
+        value = int(text.strip())
     except ValueError:
-        raise ValueError(f"attribute {attr}={text!r} is not an integer") from None
+        raise ValueError(f"attribute {attr}={text[:40]!r} is not an integer") from None
+    if not ID_RANGE[0] <= value < ID_RANGE[1]:
+        raise ValueError(f"attribute {attr}={text[:40]!r} is out of range (64-bit integer)")
+    return value
 
 
 def parse_position(text: str | None) -> tuple[int, int, int]:
     """`"x y z"`: three integers separated by single spaces, as the reference reader demands."""
     if text is None:
         raise ValueError("missing attribute 'position'")
-    if not POSITION_RE.match(text):
+    if not POSITION_RE.fullmatch(text):
         raise ValueError(f"position {text!r} is not three integers separated by single spaces")
     x, y, z = (int(v) for v in text.split(" "))
     return x, y, z
@@ -266,7 +317,7 @@ def _read_scenes(src: _Source, tb: Treebank, dropped_layouts: set[str]) -> None:
         tb.scenes[sid] = Scene(sid, ends["before"], ends["after"])
 
 
-def _read_commands(src: _Source, tb: Treebank, dropped_scenes: set[str]) -> None:
+def _read_commands(src: _Source, tb: Treebank, dropped_scenes: set[str], max_words: int | None = None) -> None:
     file = src.label("commands.xml")
     for n, el in enumerate(_parse(src, "commands.xml", "commands").iter("command")):
         ident = el.get("id", f"#{n + 1} (no id)")
@@ -281,6 +332,8 @@ def _read_commands(src: _Source, tb: Treebank, dropped_scenes: set[str]) -> None
             text = " ".join((el.get("text") or "").split())
             if not text:
                 raise ValueError("empty command text")
+            if max_words and len(text.split()) > max_words:
+                raise ValueError(f"{len(text.split())} words, more than etr.max_words = {max_words}: {quote(text)}")
         except ValueError as e:
             tb.discarded.append(Discard("command", ident, file, str(e)))
             continue
@@ -299,10 +352,13 @@ def _read_comments(src: _Source, tb: Treebank) -> None:
         tb.comments[cid] = (el.get("comment") or "").strip() or "(no comment text)"
 
 
-def read_treebank(path: str | Path, discard_commented: bool = True) -> Treebank:
+def read_treebank(path: str | Path, discard_commented: bool = True, max_words: int | None = None) -> Treebank:
     """Read and validate a treebank folder or zip. The result holds only usable items: commands
-    not annotated as faulty (if `discard_commented`), scenes with at least one such command, and
-    layouts that start at least one such scene. Everything else is in `discarded`."""
+    not annotated as faulty (if `discard_commented`) and of at most `max_words` words (split on
+    whitespace, as the model counts them; None or 0: any length), scenes with at least one such
+    command, and the layouts of those scenes (before and after; `Treebank.start_layouts` are the
+    before ones).
+    Everything else is in `discarded`."""
     src = _Source(path)
     for name in REQUIRED_FILES:
         if not src.has(name):
@@ -310,7 +366,7 @@ def read_treebank(path: str | Path, discard_commented: bool = True) -> Treebank:
     tb = Treebank()
     _read_layouts(src, tb)
     _read_scenes(src, tb, {d.id for d in tb.discarded if d.kind == "layout"})
-    _read_commands(src, tb, {d.id for d in tb.discarded if d.kind == "scene"})
+    _read_commands(src, tb, {d.id for d in tb.discarded if d.kind == "scene"}, max_words)
     _read_comments(src, tb)
 
     if discard_commented:
@@ -325,10 +381,11 @@ def read_treebank(path: str | Path, discard_commented: bool = True) -> Treebank:
         tb.discarded.append(Discard("scene", str(sid), src.label("scenes.xml"),
                                     "no usable command left for this scene"))
         del tb.scenes[sid]
-    starts = {s.before for s in tb.scenes.values()}
-    for lid in sorted(set(tb.layouts) - starts):
+    needed = {lid for s in tb.scenes.values() for lid in (s.before, s.after)}
+    for lid in sorted(set(tb.layouts) - needed):
         tb.discarded.append(Discard("layout", str(lid), src.label("layouts.xml"),
-                                    "not the initial layout of any scene with a usable command"))
+                                    "neither the before nor the after layout of any scene with a "
+                                    "usable command"))
         del tb.layouts[lid]
     return tb
 

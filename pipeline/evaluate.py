@@ -49,6 +49,8 @@ class EvalParams:
     reach_radius: float = 0.5      # success radius, in block edges
     examples: int = 8
     example_score: float = 0.3
+    max_samples: int = 0           # validation samples evaluated: the first N of the val split (a seeded order); 0 = all
+    train_samples: int = 0         # training samples evaluated beside them (fitting vs generalising); 0 = none
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "EvalParams":
@@ -63,6 +65,8 @@ class EvalParams:
             p = cls(**{k: type(getattr(d, k))(sec.get(k, getattr(d, k))) for k in cls.__dataclass_fields__})
         except (TypeError, ValueError) as e:
             raise InputError("params.yaml", "evaluate", str(e)) from e
+        if p.max_samples < 0 or p.train_samples < 0:
+            raise InputError("params.yaml", "evaluate", "max_samples and train_samples must be >= 0")
         if p.batch_size < 1 or p.workers < 0 or p.max_detections < 1 or p.examples < 0:
             raise InputError("params.yaml", "evaluate", "batch_size, max_detections >= 1; workers, examples >= 0")
         if not 0 < p.iou_threshold < 1 or not 0 <= p.score_threshold < 1 or p.reach_radius <= 0:
@@ -160,46 +164,40 @@ def run_inference(model: Any, dataset: Any, collate: Any, shuffled_sentences: Se
                   meta_ids: Sequence[str], ep: EvalParams, device: torch.device,
                   keep_images: set[int] = frozenset(), progress: bool = True) -> Inference:
     """One pass over the dataset: the model's detections and joints, plus the joints for the
-    shuffled sentences from the same backbone features (captured by a forward hook on
-    model.backbone, so the image is processed once and the first output is the model's own
-    forward). Rows must arrive in meta_ids order (checked)."""
+    shuffled sentences from the same image features (the model's alt_tokens, so the image is
+    processed once). Rows must arrive in meta_ids order (checked)."""
     from torch.utils.data import DataLoader
 
     from model.checkpoint import encode
 
     loader = DataLoader(dataset, batch_size=ep.batch_size, num_workers=ep.workers, collate_fn=collate)
-    captured: dict[str, list[torch.Tensor]] = {}
-    hook = model.backbone.register_forward_hook(lambda _m, _i, out: captured.__setitem__("f", list(out.values())))
     ids, dets, gts, joints, shuffled = [], [], [], [], []
     images: dict[int, np.ndarray] = {}
     i0 = 0
-    try:
-        with torch.inference_mode():
-            for batch in tqdm(loader, desc="evaluate: validation", unit="batch", disable=not progress):
-                b = len(batch["sample_id"])
-                if list(batch["sample_id"]) != list(meta_ids[i0:i0 + b]):
-                    raise RuntimeError(f"loader order differs from the shards' at row {i0}: "
-                                       f"{batch['sample_id'][:2]} vs {list(meta_ids[i0:i0 + 2])}")
-                x = batch["image"].to(device)
-                out, jp = model(list(x), batch["tokens"].to(device), batch["token_mask"].to(device))
-                tok, mask = encode(model.tokenizer, list(shuffled_sentences[i0:i0 + b]))
-                enc, m = model.language(tok.to(device), mask.to(device))
-                js = model.visuomotor(captured.pop("f"), enc, m)
-                for k, d in enumerate(out):
-                    s = d["scores"].float().cpu().numpy()
-                    order = np.argsort(-s, kind="stable")
-                    order = order[s[order] >= ep.score_threshold][: ep.max_detections]
-                    dets.append({"boxes": d["boxes"].float().cpu().numpy()[order], "scores": s[order],
-                                 "labels": d["labels"].cpu().numpy()[order]})
-                    gts.append({"boxes": batch["boxes"][k].numpy(), "labels": batch["labels"][k].numpy()})
-                    if i0 + k in keep_images:
-                        images[i0 + k] = (batch["image"][k].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-                joints.append(jp.float().cpu().numpy())
-                shuffled.append(js.float().cpu().numpy())
-                ids += list(batch["sample_id"])
-                i0 += b
-    finally:
-        hook.remove()
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc=f"evaluate: {dataset.split}", unit="batch", disable=not progress):
+            b = len(batch["sample_id"])
+            if list(batch["sample_id"]) != list(meta_ids[i0:i0 + b]):
+                raise RuntimeError(f"loader order differs from the shards' at row {i0}: "
+                                   f"{batch['sample_id'][:2]} vs {list(meta_ids[i0:i0 + 2])}")
+            x = batch["image"].to(device)
+            tok, mask = encode(model.tokenizer, list(shuffled_sentences[i0:i0 + b]))
+            camera = batch["camera"].to(device) if "camera" in batch else None
+            out, jp, js = model(list(x), batch["tokens"].to(device), batch["token_mask"].to(device), camera=camera,
+                                alt_tokens=tok.to(device), alt_mask=mask.to(device))
+            for k, d in enumerate(out):
+                s = d["scores"].float().cpu().numpy()
+                order = np.argsort(-s, kind="stable")
+                order = order[s[order] >= ep.score_threshold][: ep.max_detections]
+                dets.append({"boxes": d["boxes"].float().cpu().numpy()[order], "scores": s[order],
+                             "labels": d["labels"].cpu().numpy()[order]})
+                gts.append({"boxes": batch["boxes"][k].numpy(), "labels": batch["labels"][k].numpy()})
+                if i0 + k in keep_images:
+                    images[i0 + k] = (batch["image"][k].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+            joints.append(jp.float().cpu().numpy())
+            shuffled.append(js.float().cpu().numpy())
+            ids += list(batch["sample_id"])
+            i0 += b
     if i0 != len(meta_ids):
         raise RuntimeError(f"the loader gave {i0} samples, the shards hold {len(meta_ids)}")
     return Inference(ids, dets, gts, np.concatenate(joints), np.concatenate(shuffled), images)
@@ -233,14 +231,7 @@ def compute_results(inf: Inference, meta: pd.DataFrame, cells: list[np.ndarray],
     """Metrics and tables from one inference pass and the validation metadata (same row order).
     `fk_board(q_rad [N, 6]) -> [N, 3]` is the robot's forward kinematics in the board frame."""
     n = len(meta)
-    present = [np.asarray(p, bool) for p in meta["present"]]
-    gts = []
-    for i, g in enumerate(inf.ground_truth):
-        c = cells[i][present[i]][:, :2]
-        if len(c) != len(g["boxes"]):
-            raise RuntimeError(f"sample {meta['sample_id'].iloc[i]!r}: {len(g['boxes'])} boxes but "
-                               f"{len(c)} visible blocks in the shard row")
-        gts.append({**g, "cells": c})
+    gts = ground_truth_cells(inf, meta, cells)
     det = M.evaluate_detections(inf.detections, gts, len(class_names), iou_threshold)
     bias = M.location_bias(det.per_cell)
 
@@ -341,6 +332,46 @@ def compute_results(inf: Inference, meta: pd.DataFrame, cells: list[np.ndarray],
     return res
 
 
+def ground_truth_cells(inf: Inference, meta: pd.DataFrame, cells: list[np.ndarray]) -> list[dict[str, np.ndarray]]:
+    """The ground truth of each sample with the grid cell (x, y) of each visible box."""
+    gts = []
+    for i, g in enumerate(inf.ground_truth):
+        c = cells[i][np.asarray(meta["present"].iloc[i], bool)][:, :2]
+        if len(c) != len(g["boxes"]):
+            raise RuntimeError(f"sample {meta['sample_id'].iloc[i]!r}: {len(g['boxes'])} boxes but "
+                               f"{len(c)} visible blocks in the shard row")
+        gts.append({**g, "cells": c})
+    return gts
+
+
+def per_background(split: str, inf: Inference, res: Results, meta: pd.DataFrame, cells: list[np.ndarray],
+                   train_mean: np.ndarray, n_classes: int, iou_threshold: float) -> pd.DataFrame:
+    """Per background of one split: samples, MSE of the model, the constant and the shuffled
+    sentences, mAP@0.5, reach success and wrong-object rates."""
+    preds = res.tables["predictions"]
+    true = np.stack(meta["joints_norm"].map(np.asarray)).astype(float)
+    sq_c = ((np.asarray(train_mean)[None] - true) ** 2).mean(1)
+    gts = ground_truth_cells(inf, meta, cells)
+    rows = []
+    for bg in sorted(meta["background_id"].unique()):
+        idx = np.flatnonzero(meta["background_id"].to_numpy() == bg)
+        det = M.evaluate_detections([inf.detections[i] for i in idx], [gts[i] for i in idx], n_classes, iou_threshold)
+        p = preds.iloc[idx]
+        rows.append({"split": split, "background_id": bg, "samples": len(idx), "mse": float(p["sq_error"].mean()),
+                     "constant_mse": float(sq_c[idx].mean()), "shuffled_mse": float(p["sq_error_shuffled"].mean()),
+                     "map50": det.map50, "reach_success": float(p["success"].mean()),
+                     "wrong_object": float(p["wrong_object"].mean())})
+    return pd.DataFrame(rows)
+
+
+def split_summary(res: Results) -> dict[str, Any]:
+    """The headline figures of one evaluated split."""
+    m = res.metrics
+    return {"samples": m["samples"], "map50": m["detection"]["map50"], "mse": m["visuomotor"]["mse"],
+            "constant_mse": m["controls"]["constant_mse"], "shuffled_sentence_mse": m["controls"]["shuffled_sentence_mse"],
+            "reach_success_rate": m["reach"]["success_rate"], "wrong_object_rate": m["reach"]["wrong_object_rate"]}
+
+
 def distribution_counts(metas: Sequence[pd.DataFrame], cells_per_split: Sequence[list[np.ndarray]]) -> dict[tuple[int, int], int]:
     """Visible block instances per grid cell (x, y) over the given splits (the paper's block
     distribution: training and validation together)."""
@@ -419,15 +450,28 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
     log.info("read %s: %s at %s, step %d, %d classes, vocabulary %d", models_dir, cfg.backbone,
              list(cfg.input_size), model.step, len(model.class_names), len(model.tokenizer))
 
-    dataset = ShardDataset(shard_dir, "val", input_size=cfg.input_size, tokenizer=model.tokenizer, shuffle=False)
+    meta = read_split_meta(shard_dir, "val")
+    n_all = len(meta)
+    if ep.max_samples and ep.max_samples < n_all:
+        meta = meta.iloc[:ep.max_samples].reset_index(drop=True)
+        log.info("evaluate.max_samples %d: the first %d of the %d validation samples (the shards' seeded order; "
+                 "per background %s)", ep.max_samples, len(meta), n_all,
+                 meta["background_id"].value_counts().sort_index().to_dict())
+    rows = range(len(meta)) if len(meta) < n_all else None
+    dataset = ShardDataset(shard_dir, "val", input_size=cfg.input_size, tokenizer=model.tokenizer, shuffle=False,
+                           rows=rows)
     if tuple(dataset.class_names) != tuple(model.class_names):
         raise InputError(shard_dir / "val", "class_names", f"{dataset.class_names} differ from the model's {model.class_names}")
     lower, upper = dataset.joint_lower.astype(float), dataset.joint_upper.astype(float)
     lim = model.joint_limits
-    if lim and (list(lim["names"]) != list(dataset.joint_names) or
+    if not lim or lim.get("normalisation") != dataset.meta.get("joint_normalisation"):
+        raise InputError(models_dir, "joints", f"the model was trained on joints normalised as "
+                         f"{(lim or {}).get('normalisation') or 'by the joint limits (older shards)'}, the shards as "
+                         f"{dataset.meta.get('joint_normalisation')!r}: retrain on these shards")
+    if (list(lim["names"]) != list(dataset.joint_names) or
                 not np.allclose(lim["lower"], lower, atol=1e-6) or not np.allclose(lim["upper"], upper, atol=1e-6)):
-        raise InputError(models_dir, "joints", "the model was trained on joints normalised by other limits than the shards'")
-    meta = read_split_meta(shard_dir, "val")
+        raise InputError(models_dir, "joints", "the model was trained on joints normalised by another range than the "
+                         "shards' (the training split's min/max): retrain on these shards")
     train_meta = read_split_meta(shard_dir, "train", ("layout_id", "block_ids", "present", "joints_norm", "sample_id"))
     if len(train_meta) == 0:
         raise InputError(shard_dir / "train", "files", "no training samples: the constant control needs their mean joints")
@@ -469,6 +513,33 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
                           board, robot.fk_board, targets, shuffled, ep.reach_radius,
                           distribution_counts([train_meta, meta], [train_cells, cells]), ep.iou_threshold, context)
     res.examples = example_pictures(res, inf, meta, calib_dir, cfg.input_size, ep.example_score)
+    n_classes = len(model.class_names)
+    tables = [per_background("val", inf, res, meta, cells, train_mean, n_classes, ep.iou_threshold)]
+    if ep.train_samples:
+        tmeta = read_split_meta(shard_dir, "train").iloc[:ep.train_samples].reset_index(drop=True)
+        tdata = ShardDataset(shard_dir, "train", input_size=cfg.input_size, tokenizer=model.tokenizer, shuffle=False,
+                             rows=range(len(tmeta)))
+        tsent = tmeta["sentence"].tolist()
+        check_sentences(tsent, tmeta["sample_id"].tolist(), cfg.max_tokens, shard_dir / "train")
+        tshuf = [tsent[j] for j in M.derangement(len(tmeta), rng_for(seed, STAGE, "shuffled sentences", "train"))]
+        tcells = [train_cells[i] for i in range(len(tmeta))]  # train_meta shares the file order
+        if target_mode == "actual":
+            act_t = actual_targets(ik_dir / "actual.parquet", tmeta["sample_id"].tolist())
+            ttargets = np.stack([act_t[s] for s in tmeta["sample_id"]])
+        else:
+            ttc = np.stack(tmeta["target_cell"].map(np.asarray))
+            ttargets = board.cell_centre(ttc[:, 0], ttc[:, 1], ttc[:, 2])
+        t_t = Stopwatch()
+        tinf = run_inference(model, tdata, collate, tshuf, tmeta["sample_id"].tolist(), ep, device, set(), progress)
+        log.info("inference: %d training samples in %.1f s", len(tmeta), t_t.seconds)
+        tres = compute_results(tinf, tmeta, tcells, model.class_names, dataset.joint_names, lower, upper, train_mean,
+                               board, robot.fk_board, ttargets, tshuf, ep.reach_radius, {}, ep.iou_threshold)
+        res.metrics["train_split"] = split_summary(tres)
+        tables.append(per_background("train", tinf, tres, tmeta, tcells, train_mean, n_classes, ep.iou_threshold))
+    res.tables["per_background"] = pd.concat(tables, ignore_index=True)
+    res.metrics["val_split"] = split_summary(res)
+    res.metrics["evaluated"] = {"val_samples": len(meta), "val_samples_in_split": n_all,
+                                "train_samples": res.metrics.get("train_split", {}).get("samples", 0)}
     metrics = json_safe(res.metrics)
     write_json(reports_dir / "metrics.json", metrics)
     written = report.write_report(reports_dir, res, metrics)

@@ -1,10 +1,15 @@
 """The paper's two studies as DVC experiments: queue them, run them, tabulate them.
 
-    python -m pipeline.experiments queue ablation  [--seeds 0 1 2] [-S key=value ...]
+    python -m pipeline.experiments queue paper     [--seeds 0]     # the paper's exact configuration (GPU-sized)
+    python -m pipeline.experiments queue ablation  [--seeds 0 1 2] [--profile paper|cpu] [-S key=value ...]
     python -m pipeline.experiments queue backbones [--seeds 0 1 2] [--backbones resnet50 ...] [-S key=value ...]
     python -m pipeline.experiments run --jobs 2      # dvc queue start -j 2, and wait for the queue
     python -m pipeline.experiments report            # dvc exp show --json -> reports/ablation.md, backbones.md
 
+params.yaml is the CPU profile (a from-scratch recipe that learns in about an hour on 2 cores); every
+study runs by default in the paper's profile, `PAPER_PROFILE`: params.yaml's keys set back to the
+paper's ResNet-152 at 990 x 540, Adam 1e-5, batch 1, 32k iterations, the paper's fusion, no
+grounding or camera (`--profile cpu` keeps params.yaml's recipe instead).
 `queue` stages one `dvc exp run --queue -n <name> -S ...` per (row, seed): the visuomotor ablation's
 four loss combinations (Fig. 9: classification only, no auxiliary task, both, regression only; the
 visuomotor loss always on) and the detection backbone study (Table II: detection only, vis = 0).
@@ -54,12 +59,25 @@ BACKBONES: tuple[tuple[str, str | None], ...] = (
     ("densenet121", "Densenet121"), ("resnet50", "Resnet50"), ("resnet101", "Resnet101"),
     ("resnet152", "Resnet152"),
 )
-STUDY_PREFIX = {"ablation": "abl", "backbones": "bb"}
+STUDY_PREFIX = {"ablation": "abl", "backbones": "bb", "paper": "paper"}
 # Keys each study sets itself (an extra -S on them is an error) and defaults extras may replace.
 FIXED_KEYS = {"ablation": ("train.loss.reg", "train.loss.cls", "train.loss.vis", "train.seed"),
-              "backbones": ("train.backbone", "train.loss.reg", "train.loss.cls", "train.loss.vis", "train.seed")}
+              "backbones": ("train.backbone", "train.loss.reg", "train.loss.cls", "train.loss.vis", "train.seed"),
+              "paper": ("train.seed",)}
+# The paper's configuration (specs/paper.md) as overrides of params.yaml's CPU profile.
+PAPER_PROFILE: dict[str, str] = {
+    "train.backbone": "resnet152", "train.norm": "auto", "train.fpn_channels": "256",
+    "train.input_size": "[990,540]", "train.iterations": "32000", "train.batch_size": "1",
+    "train.optimizer.name": "adam", "train.optimizer.lr": "1e-05", "train.optimizer.eps": "1e-09",
+    "train.optimizer.weight_decay": "0", "train.warmup": "0", "train.schedule": "plateau", "train.grad_clip": "0",
+    "train.plateau_every": "1000", "train.checkpoint_every": "1000", "train.log_every": "100", "train.workers": "2",
+    "train.anchors.scale_with_input": "false", "train.visuomotor.fusion": "paper", "train.visuomotor.camera": "false",
+    "train.visuomotor.hidden": "[900,900]", "train.loss.reg": "1", "train.loss.cls": "1", "train.loss.vis": "1",
+    "train.loss.ground": "0", "evaluate.max_samples": "0", "evaluate.train_samples": "0",
+}
+PROFILES = ("paper", "cpu")
 # The paper trained its detectors for 50k iterations (SGD; our train stage has Adam only).
-STUDY_DEFAULTS = {"ablation": {}, "backbones": {"train.iterations": "50000"}}
+STUDY_DEFAULTS = {"ablation": {}, "backbones": {"train.iterations": "50000"}, "paper": {}}
 DEFAULT_SEEDS = (0, 1, 2)
 ACTIVE_STATES = ("queued", "running")
 
@@ -106,12 +124,15 @@ def parse_overrides(extra: Sequence[str], study: str) -> dict[str, str]:
 
 
 def _specs(study: str, rows: Iterable[tuple[str, dict[str, Any]]], seeds: Sequence[int],
-           extra: Sequence[str]) -> list[ExpSpec]:
+           extra: Sequence[str], profile: str = "paper") -> list[ExpSpec]:
     if not seeds:
         raise InputError("command line", "--seeds", "no seeds given")
     if len(set(seeds)) != len(seeds):
         raise InputError("command line", "--seeds", f"repeated seeds in {list(seeds)}")
-    merged = {**STUDY_DEFAULTS[study], **parse_overrides(extra, study)}
+    if profile not in PROFILES:
+        raise InputError("command line", "--profile", f"{profile!r}: expected one of {PROFILES}")
+    base = {k: v for k, v in PAPER_PROFILE.items() if k not in FIXED_KEYS[study]} if profile == "paper" else {}
+    merged = {**base, **STUDY_DEFAULTS[study], **parse_overrides(extra, study)}
     specs = []
     for row, sets in rows:
         for seed in seeds:
@@ -121,15 +142,21 @@ def _specs(study: str, rows: Iterable[tuple[str, dict[str, Any]]], seeds: Sequen
     return specs
 
 
-def ablation_specs(seeds: Sequence[int] = DEFAULT_SEEDS, extra: Sequence[str] = ()) -> list[ExpSpec]:
+def ablation_specs(seeds: Sequence[int] = DEFAULT_SEEDS, extra: Sequence[str] = (),
+                   profile: str = "paper") -> list[ExpSpec]:
     """The four loss combinations x seeds; every weight set explicitly (vis always 1)."""
     rows = [(key, {"train.loss.reg": w[0], "train.loss.cls": w[1], "train.loss.vis": w[2]})
             for key, _, w in ABLATION_ROWS]
-    return _specs("ablation", rows, seeds, extra)
+    return _specs("ablation", rows, seeds, extra, profile)
+
+
+def paper_specs(seeds: Sequence[int] = (0,), extra: Sequence[str] = ()) -> list[ExpSpec]:
+    """The paper's configuration (PAPER_PROFILE), one run per seed."""
+    return _specs("paper", [("run", {})], seeds, extra, "paper")
 
 
 def backbone_specs(seeds: Sequence[int] = DEFAULT_SEEDS, backbones: Sequence[str] | None = None,
-                   extra: Sequence[str] = ()) -> list[ExpSpec]:
+                   extra: Sequence[str] = (), profile: str = "paper") -> list[ExpSpec]:
     """Detection only (boxes + classes, no visuomotor loss) per backbone x seeds."""
     known = [b for b, _ in BACKBONES]
     chosen = list(backbones) if backbones else known
@@ -137,7 +164,7 @@ def backbone_specs(seeds: Sequence[int] = DEFAULT_SEEDS, backbones: Sequence[str
         if b not in known:
             raise InputError("command line", f"--backbones {b}", f"not one of {known}")
     rows = [(b, {"train.backbone": b, "train.loss.reg": 1, "train.loss.cls": 1, "train.loss.vis": 0}) for b in chosen]
-    return _specs("backbones", rows, seeds, extra)
+    return _specs("backbones", rows, seeds, extra, profile)
 
 
 def dvc(*args: str, cwd: Path = Path("."), check: bool = True, timeout_s: float | None = None) -> subprocess.CompletedProcess:
@@ -396,7 +423,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     sub = ap.add_subparsers(dest="command", required=True)
     q = sub.add_parser("queue", help="queue one study as `dvc exp run --queue` experiments")
     q.add_argument("study", choices=sorted(STUDY_PREFIX))
-    q.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS))
+    q.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 (paper: 0)")
+    q.add_argument("--profile", choices=PROFILES, default="paper",
+                   help="paper: the paper's configuration (PAPER_PROFILE); cpu: params.yaml's recipe")
     q.add_argument("--backbones", nargs="+", help="backbone study only: a subset of the backbones")
     q.add_argument("-S", "--set-param", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                    help="an override for every queued run, like dvc exp run -S")
@@ -410,12 +439,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     log = get_logger(STAGE)
     watch = Stopwatch()
     if args.command == "queue":
-        if args.study == "ablation":
-            if args.backbones:
-                raise InputError("command line", "--backbones", "only for the backbones study")
-            specs = ablation_specs(args.seeds, args.extra)
+        if args.backbones and args.study != "backbones":
+            raise InputError("command line", "--backbones", "only for the backbones study")
+        if args.study == "paper":
+            if args.profile != "paper":
+                raise InputError("command line", "--profile", "the paper study is the paper's profile")
+            specs = paper_specs(args.seeds or [0], args.extra)
+        elif args.study == "ablation":
+            specs = ablation_specs(args.seeds or list(DEFAULT_SEEDS), args.extra, args.profile)
         else:
-            specs = backbone_specs(args.seeds, args.backbones, args.extra)
+            specs = backbone_specs(args.seeds or list(DEFAULT_SEEDS), args.backbones, args.extra, args.profile)
         queue(specs, force=args.force)
         log.info(f"queued {len(specs)} {args.study} experiment(s) in {watch.seconds:.1f} s; "
                  f"run them with `python -m pipeline.experiments run --jobs N`")

@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import ar_render
-from pipeline.common import InputError, Stopwatch, atomic_path, get_logger, load_params
+from pipeline.common import InputError, Stopwatch, atomic_path, get_logger, load_params, remove_stale_temps
 
 SAMPLES = Path("data/etr/samples.parquet")
 LAYOUTS = Path("data/etr/layouts.parquet")
@@ -136,6 +136,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_sheet(samples, blocks, cfg, seed, wanted)
         log.info(f"wrote {SHEET} in {clock.seconds:.1f} s")
         return
+    # a run killed mid-write (older versions wrote the temporary file beside the output)
+    for stale in remove_stale_temps(OUT_DIR, [f"{bg}.parquet" for bg in wanted], legacy=True):
+        log.info(f"removed {stale}, left by an interrupted run")
     n_workers = ar_render.resolve_workers(cfg.workers, len(samples))
     for bg in wanted:
         sel = samples[samples["background_id"] == bg]

@@ -336,7 +336,10 @@ def build_html(metrics: Mapping[str, Any], tables: Mapping[str, Any], figures: M
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>NICO visuomotor evaluation</title>"
              f"<style>{CSS}</style></head><body>"]
     parts.append("<h1>Shared visuomotor model: evaluation on the validation set</h1>")
-    parts.append(f"<p class='small'>{_num(m['samples'])} validation samples; model "
+    ev = m.get("evaluated", {})
+    part = (f" (the first of the {_num(ev['val_samples_in_split'])} in the shards' seeded order: evaluate.max_samples)"
+            if ev.get("val_samples_in_split", 0) > m["samples"] else "")
+    parts.append(f"<p class='small'>{_num(m['samples'])} validation samples{part}; model "
                  f"{html.escape(str(ctx.get('backbone', '?')))} at input {ctx.get('input_size', '?')}, "
                  f"fusion {html.escape(str(ctx.get('fusion', '?')))}, loss weights {ctx.get('loss_weights', '?')}, "
                  f"step {ctx.get('checkpoint_step', '?')}; labels from ik.target {ctx.get('ik_target', '?')}. "
@@ -394,7 +397,8 @@ def build_html(metrics: Mapping[str, Any], tables: Mapping[str, Any], figures: M
             parts.append(_img(figures[key], alt))
 
     parts.append("<h2>Visuomotor</h2>")
-    parts.append(f"<p>MSE on the joints normalised to [0, 1] by their limits (the paper's metric): "
+    parts.append(f"<p>MSE on the joints normalised to [0, 1] by the training split's min/max (the original "
+                 f"code's normalisation, so comparable with the paper's figures): "
                  f"<b>{_num(vm['mse'])}</b>; mean absolute error {_num(vm['mae_deg_mean'], '.2f')} deg.</p>")
     abl = [[k, f"{v[0]:.4f} &plusmn; {v[1]:.4f}"] for k, v in PAPER_ABLATION_MSE.items()]
     pj = tables["per_joint"]
@@ -424,6 +428,23 @@ def build_html(metrics: Mapping[str, Any], tables: Mapping[str, Any], figures: M
     parts.append(f"<p class='small'>The shuffle is a seeded derangement (params seed); "
                  f"{_num(100 * ctl['shuffled_identical_fraction'], '.1f')}% of the samples received an identical "
                  "sentence text by chance.</p>")
+
+    pb = tables.get("per_background")
+    if pb is not None and len(pb):
+        ev = m.get("evaluated", {})
+        parts.append("<h2>Fitting and generalising, per background</h2>")
+        parts.append(f"<p>Validation: {_num(ev.get('val_samples'))} of the {_num(ev.get('val_samples_in_split'))} "
+                     "validation samples (the first of the shards' seeded order; `evaluate.max_samples`), on the three "
+                     "held-out backgrounds, whose camera poses the model never saw. Training: the first "
+                     f"{_num(ev.get('train_samples'))} training samples (`evaluate.train_samples`). A model that fits "
+                     "but does not generalise is good on the training rows only.</p>")
+        parts.append(_table(["split", "background", "samples", "MSE", "MSE / constant", "shuffled / model", "mAP@0.5",
+                             "reach success", "wrong object"],
+                            [[r["split"], html.escape(str(r["background_id"])), _num(int(r["samples"])), _num(r["mse"]),
+                              _num(r["mse"] / r["constant_mse"] if r["constant_mse"] else None, ".2f"),
+                              _num(r["shuffled_mse"] / r["mse"] if r["mse"] else None, ".2f"),
+                              _num(None if r["map50"] != r["map50"] else r["map50"], ".3f"), _num(r["reach_success"], ".3f"),
+                              _num(r["wrong_object"], ".3f")] for r in pb.to_dict("records")]))
 
     parts.append("<h2>Simulated reach</h2>")
     parts.append(f"<p>The predicted angles through MuJoCo forward kinematics of NICO's left arm; success = grasp site "

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from pipeline.common import rng_for
+from pipeline.common import PARAMS_FILE, InputError, rng_for
 
 VARIANTS = 4  # 0 clean, 1-3 noisy (the paper)
 LAYOUT_STRIDE = 7
@@ -42,9 +42,11 @@ def build_samples(commands: pd.DataFrame, background_ids: Sequence[str], val_ids
     text). Each sample's sentence is one of its layout's commands, drawn from (seed, sample id)."""
     unknown = sorted(set(val_ids) - set(background_ids))
     if unknown:
-        raise ValueError(f"params.yaml: backgrounds.val names ids not in backgrounds.ids: {unknown}")
+        raise InputError(PARAMS_FILE, "backgrounds.val", f"names ids not in backgrounds.ids: {unknown}")
     if len(set(background_ids)) != len(background_ids):
-        raise ValueError("params.yaml: backgrounds.ids has duplicates")
+        raise InputError(PARAMS_FILE, "backgrounds.ids", "has duplicates")
+    if not background_ids:
+        raise InputError(PARAMS_FILE, "backgrounds.ids", "is empty")
     by_layout = {lid: g.sort_values("command_id") for lid, g in commands.groupby("layout_id")}
     layout_ids = np.array(sorted(by_layout))
     layout_ids = layout_ids[rng_for(seed, "layout-order").permutation(len(layout_ids))]

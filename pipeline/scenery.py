@@ -37,6 +37,8 @@ import trimesh  # noqa: E402
 # and furniture's shadows on the table. Both modules copied the constant at import.
 pyrender.light.SHADOW_TEX_SZ = pyrender.renderer.SHADOW_TEX_SZ = 1024
 
+from collections.abc import MutableSet  # noqa: E402
+
 from pipeline.board import Board  # noqa: E402
 from pipeline.common import rng_for  # noqa: E402
 from pipeline.nico_arm import HEAD  # noqa: E402
@@ -44,6 +46,65 @@ from pipeline.nico_arm import HEAD  # noqa: E402
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 TABLE_KINDS = ("wood", "laminate", "cloth", "melamine", "linoleum")
 TOY_KINDS = ("ball", "ring", "can", "capsule", "duck")
+
+# --------------------------------------------------------------------------------------------
+# A pyrender scene that draws the same way in every run
+# --------------------------------------------------------------------------------------------
+class _InsertionOrderedSet(MutableSet):
+    """A set that iterates in insertion order (a dict's keys); set operators keep that order."""
+
+    def __init__(self, items=()):
+        self._items = dict.fromkeys(items)
+
+    def __contains__(self, item) -> bool:
+        return item in self._items
+
+    def __iter__(self):
+        return iter(list(self._items))
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def add(self, item) -> None:
+        self._items[item] = None
+
+    def discard(self, item) -> None:
+        self._items.pop(item, None)
+
+    def remove(self, item) -> None:
+        del self._items[item]
+
+    def copy(self) -> "_InsertionOrderedSet":
+        return _InsertionOrderedSet(self._items)
+
+
+class OrderedScene(pyrender.Scene):
+    """A pyrender.Scene (0.1.45) whose node collections iterate in the order nodes were added.
+
+    pyrender keeps a scene's nodes in plain sets of objects hashed by id(), so their iteration
+    order follows memory addresses and changes from run to run. Two things in its renderer follow
+    that order: the draw order of opaque meshes at the same distance from the camera (it sorts
+    by the distance of each node's origin, and a mesh with its geometry in the vertices sits at
+    the origin: most of a room), which decides which of two surfaces meeting at an edge or in a
+    plane wins the depth test; and the order of the lights in the shader's sum (float
+    rounding). Both changed a few pixels of a photo (up to ~50 levels) between identical runs.
+    Here the draw order is pyrender's distance sort with ties in insertion order, and the lights
+    are summed in insertion order (point, spot, then directional lights)."""
+
+    _SETS = ("_nodes", "_mesh_nodes", "_point_light_nodes", "_spot_light_nodes",
+             "_directional_light_nodes", "_camera_nodes")
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(**kwargs)  # no nodes yet: they are added (in order) afterwards
+        self._ordered_sets()
+
+    def _ordered_sets(self) -> None:
+        for name in self._SETS:
+            setattr(self, name, _InsertionOrderedSet(getattr(self, name)))
+
+    def clear(self) -> None:
+        super().clear()
+        self._ordered_sets()
 
 
 # --------------------------------------------------------------------------------------------
@@ -507,7 +568,7 @@ def build_scene(rng: np.random.Generator, board: Board, spec: SceneSpec, T_cw: n
     z0 = board.origin_in_torso[2]
     centre = board_centre_world(board)
     ambient = rng.uniform(0.12, 0.3) * _colour_temperature(rng)
-    scene = pyrender.Scene(ambient_light=ambient, bg_color=[0.3, 0.3, 0.3, 1.0])
+    scene = OrderedScene(ambient_light=ambient, bg_color=[0.3, 0.3, 0.3, 1.0])
 
     # Table: top quad with a procedural surface, slightly below the sheet (paper thickness).
     tx0, tx1 = centre[0] - rng.uniform(0.4, 0.5), centre[0] + rng.uniform(0.45, 0.65)

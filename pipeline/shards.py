@@ -2,9 +2,14 @@
 
     python -m pipeline.shards
 
-Reads data/etr/{samples,layouts}.parquet, data/renders/<background>.parquet and
+Reads data/etr/{samples,layouts}.parquet, data/renders/<background>.parquet,
+data/calibration/<background>.json (each photo's camera, written into the shard metadata) and
 data/ik/grid.parquet (or data/ik/actual.parquet when `ik.target: actual`); writes
 data/shards/{train,val}/part-NNNNN.parquet and data/shards/manifest.json.
+
+Joints: `joints` in radians and `joints_norm` scaled to [0, 1] by the min/max of the training
+split's labels (the original code's normalisation; the min, max and the limits go into the shard
+metadata, see `joint_range`).
 
 Two passes keep memory bounded by one part's images: pass 1 reads every column of the renders
 except the images, validates them against the samples, layouts and labels, decides what is
@@ -41,7 +46,8 @@ from pipeline.common import InputError, Stopwatch, file_sha256, get_logger, load
 STAGE = "shards"
 SPLITS = ("train", "val")
 METADATA_KEY = b"nico_shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: joints_norm by the training split's min/max; cameras in the metadata
+JOINT_NORMALISATION = "train_minmax"
 # The params sections that determine a shard's content (everything upstream of training).
 # The params this stage reads (also its DVC params): their hash goes into the shard metadata.
 # Upstream params reach the shards through the upstream outputs, which DVC tracks as deps.
@@ -69,7 +75,7 @@ SCHEMA = pa.schema(
         ("target_box", BOX),
         ("target_cell", pa.list_(pa.int32(), 3)),  # (x, y, z) of the target block in its layout
         ("joints", pa.list_(pa.float32(), 6)),     # radians, pipeline.nico_arm.JOINT_NAMES order
-        ("joints_norm", pa.list_(pa.float32(), 6)),  # [0, 1] by the joint limits
+        ("joints_norm", pa.list_(pa.float32(), 6)),  # [0, 1] by the training split's min/max (joint_range)
     ]
 )
 
@@ -323,6 +329,18 @@ class Plan:
     excluded: list[dict[str, str]]
     image_size: tuple[int, int]
     render_files: list[Path]
+    joint_min: np.ndarray | None = None  # set by normalise_plan: the training split's min/max
+    joint_max: np.ndarray | None = None
+    cameras: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def normalise_plan(plan: Plan, calib_dir: Path) -> None:
+    """The training split's joint min/max into the plan and every row's joints_norm; the cameras
+    of the backgrounds in use."""
+    plan.joint_min, plan.joint_max = joint_range(plan.meta)
+    normalise_joints(plan.meta, plan.joint_min, plan.joint_max)
+    bgs = list(dict.fromkeys(plan.meta["background_id"]))
+    plan.cameras = read_cameras(calib_dir, bgs, plan.image_size)
 
 
 def render_path(renders_dir: Path, background_id: str) -> Path:
@@ -457,7 +475,56 @@ def _schema_names(path: Path) -> list[str]:
 # ----------------------------------------------------------------------------- writing
 
 
-def shard_metadata(image_size: tuple[int, int], phash: str, split: str) -> dict[str, Any]:
+def joint_range(meta: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) per joint, radians, over the training split's labels: the normalisation of
+    `joints_norm` (a joint that never moves in the training split keeps a 1 rad range)."""
+    train = meta[meta["split"] == "train"]
+    if not len(train):
+        raise InputError("data/shards", "train split", "no training samples: the joints' min/max "
+                         "normalisation needs at least one (raise subset?)")
+    q = np.stack(train["joints"].map(np.asarray)).astype(np.float64)
+    lo, hi = q.min(0), q.max(0)
+    flat = hi - lo < 1e-6
+    hi[flat] = lo[flat] + 1.0
+    return lo, hi
+
+
+def normalise_joints(meta: pd.DataFrame, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Replace `joints_norm` by (joints - lo) / (hi - lo), in place (validation rows may fall
+    slightly outside [0, 1] where they reach beyond the training labels)."""
+    q = np.stack(meta["joints"].map(np.asarray)).astype(np.float64)
+    meta["joints_norm"] = list(((q - lo) / (hi - lo)).astype(np.float32).tolist())
+
+
+def read_cameras(calib_dir: Path, background_ids: Iterable[str], image_size: tuple[int, int]) -> dict[str, Any]:
+    """Each background's camera for the stored image size: {id: {K, R, t}} (K scaled from the
+    calibrated photo to `image_size` as the renderer scales it; R, t: board -> OpenCV camera)."""
+    import cv2
+
+    from pipeline.ar_render import scale_intrinsics
+
+    out = {}
+    for bg in background_ids:
+        path = calib_dir / f"{bg}.json"
+        try:
+            c = json.loads(path.read_text())
+            K = np.asarray(c["K"], float).reshape(3, 3)
+            rvec = np.asarray(c["rvec"], float).reshape(3)
+            tvec = np.asarray(c["tvec"], float).reshape(3)
+            src = tuple(int(v) for v in c["image_size"])
+        except FileNotFoundError as e:
+            raise InputError(path, "file", "missing (has calibrate run for this background?)") from e
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(path, "K/rvec/tvec/image_size", f"cannot read: {e}") from e
+        if not (np.isfinite(K).all() and np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+            raise InputError(path, "K/rvec/tvec", "not finite")
+        R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
+        out[bg] = {"K": scale_intrinsics(K, src, image_size).tolist(), "R": R.tolist(), "t": tvec.tolist()}
+    return out
+
+
+def shard_metadata(image_size: tuple[int, int], phash: str, split: str, joint_min: Iterable[float],
+                   joint_max: Iterable[float], cameras: Mapping[str, Any]) -> dict[str, Any]:
     """What every shard's schema metadata says about its contents."""
     return {
         "format_version": FORMAT_VERSION,
@@ -466,6 +533,10 @@ def shard_metadata(image_size: tuple[int, int], phash: str, split: str) -> dict[
         "joint_names": list(nico_arm.JOINT_NAMES),
         "joint_lower": list(nico_arm.JOINT_LOWER),
         "joint_upper": list(nico_arm.JOINT_UPPER),
+        "joint_normalisation": JOINT_NORMALISATION,
+        "joint_min": [float(v) for v in joint_min],
+        "joint_max": [float(v) for v in joint_max],
+        "cameras": dict(cameras),
         "image_size": list(image_size),
         "params_hash": phash,
     }
@@ -532,7 +603,9 @@ def write_shards(plan: Plan, out_dir: Path, sp: ShardParams, phash: str) -> tupl
         for split in SPLITS:
             (tmp / split).mkdir()
             m = plan.meta[plan.meta["split"] == split]
-            md = shard_metadata(plan.image_size, phash, split)
+            if plan.joint_min is None or plan.joint_max is None:
+                raise RuntimeError("write_shards needs a normalised plan (normalise_plan)")
+            md = shard_metadata(plan.image_size, phash, split, plan.joint_min, plan.joint_max, plan.cameras)
             for part, mp in tqdm(m.groupby("part", sort=True), desc=f"shards: write {split}", unit="file"):
                 mp = mp.sort_values("pos")
                 with pa.memory_map(str(spool_dir / f"{split}-{part:05d}.arrow")) as src:
@@ -590,6 +663,9 @@ def build_manifest(plan: Plan, files: Mapping[str, list[dict[str, Any]]], phash:
     man["class_names"] = list(blocks.CLASS_NAMES)
     man["image_size"] = list(plan.image_size)
     man["labels"] = label_source
+    if plan.joint_min is not None and plan.joint_max is not None:
+        man["joints"] = {"normalisation": JOINT_NORMALISATION, "names": list(nico_arm.JOINT_NAMES),
+                         "min": [float(v) for v in plan.joint_min], "max": [float(v) for v in plan.joint_max]}
     man["params_hash"] = phash
     man["rows_per_file"], man["row_group_size"] = sp.rows_per_file, sp.row_group_size
     return man
@@ -599,7 +675,8 @@ def build_manifest(plan: Plan, files: Mapping[str, list[dict[str, Any]]], phash:
 
 
 def run(params: Mapping[str, Any], etr_dir: Path = Path("data/etr"), renders_dir: Path = Path("data/renders"),
-        ik_dir: Path = Path("data/ik"), out_dir: Path = Path("data/shards")) -> dict[str, Any]:
+        ik_dir: Path = Path("data/ik"), out_dir: Path = Path("data/shards"),
+        calib_dir: Path = Path("data/calibration")) -> dict[str, Any]:
     """The whole stage on explicit folders; returns the manifest."""
     log = get_logger(STAGE)
     clock = Stopwatch()
@@ -623,6 +700,10 @@ def run(params: Mapping[str, Any], etr_dir: Path = Path("data/etr"), renders_dir
     log.info("read %d samples, %d layouts, %d labels from %s (ik.target %s)",
              len(samples), len(layouts), len(labels), labels_path, target_mode)
     plan = plan_shards(samples, layouts, renders_dir, bg_ids, labels, key, labels_path, sp, seed)
+    normalise_plan(plan, calib_dir)
+    log.info("joints normalised by the training split's min/max (rad): min %s, max %s; cameras of %d "
+             "backgrounds from %s", np.round(plan.joint_min, 4).tolist(), np.round(plan.joint_max, 4).tolist(),
+             len(plan.cameras), calib_dir)
     phash = params_hash(params)
     files, tmp = write_shards(plan, out_dir, sp, phash)
     try:

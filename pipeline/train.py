@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import pickle
 from dataclasses import asdict, dataclass
@@ -33,7 +34,9 @@ from pipeline.common import InputError, Stopwatch, get_logger, load_params, rng_
 STAGE = "train"
 STATE_FILE = "state.pt"
 STATE_FORMAT = "nico-visuomotor-train-state/1"
-LOSS_KEYS = ("reg", "cls", "vis", "total")
+LOSS_KEYS = ("reg", "cls", "vis", "ground", "replay", "total")
+OPTIMIZERS = ("adam", "adamw")
+SCHEDULES = ("plateau", "cosine")
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,11 @@ class TrainParams:
     lr: float = 1e-5
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-9
+    optimizer: str = "adam"        # adam (the paper) | adamw (decoupled weight decay)
+    weight_decay: float = 0.0
+    warmup: int = 0                # iterations of linear learning-rate warm-up from lr / 100
+    schedule: str = "plateau"      # plateau (the paper: reduce on plateau) | cosine (to 0 at `iterations`)
+    grad_clip: float = 0.0         # clip the gradients' global norm to this; 0 = off
     plateau_every: int = 1000
     plateau_patience: int = 2
     plateau_factor: float = 0.1
@@ -54,6 +62,7 @@ class TrainParams:
     workers: int = 2
     worker_start: str = "spawn"
     pretrained: str | None = None
+    samples: int = 0               # train on the first N rows of the train split only (0 = all)
 
     @classmethod
     def from_params(cls, train: Mapping[str, Any]) -> "TrainParams":
@@ -66,6 +75,11 @@ class TrainParams:
             lr=float(opt.get("lr", d.lr)),
             betas=tuple(float(b) for b in opt.get("betas", d.betas)),
             eps=float(opt.get("eps", d.eps)),
+            optimizer=str(opt.get("name", d.optimizer)),
+            weight_decay=float(opt.get("weight_decay", d.weight_decay)),
+            warmup=int(train.get("warmup", d.warmup)),
+            schedule=str(train.get("schedule", d.schedule)),
+            grad_clip=float(train.get("grad_clip", d.grad_clip)),
             plateau_every=int(train.get("plateau_every", d.plateau_every)),
             plateau_patience=int(train.get("plateau_patience", d.plateau_patience)),
             plateau_factor=float(train.get("plateau_factor", d.plateau_factor)),
@@ -74,12 +88,21 @@ class TrainParams:
             workers=int(train.get("workers", d.workers)),
             worker_start=str(train.get("worker_start", d.worker_start)),
             pretrained=train.get("pretrained") or None,
+            samples=int(train.get("samples", d.samples)),
         )
         for key in ("iterations", "batch_size", "plateau_every", "checkpoint_every", "log_every"):
             if getattr(tp, key) < 1:
                 raise InputError("params.yaml", f"train.{key}", "must be >= 1")
         if tp.worker_start not in ("spawn", "forkserver", "fork"):
             raise InputError("params.yaml", "train.worker_start", "expected spawn, forkserver or fork")
+        if tp.optimizer not in OPTIMIZERS:
+            raise InputError("params.yaml", "train.optimizer.name", f"{tp.optimizer!r}: expected one of {OPTIMIZERS}")
+        if tp.schedule not in SCHEDULES:
+            raise InputError("params.yaml", "train.schedule", f"{tp.schedule!r}: expected one of {SCHEDULES}")
+        if tp.samples < 0:
+            raise InputError("params.yaml", "train.samples", "must be >= 0 (0 = the whole train split)")
+        if tp.warmup < 0 or tp.grad_clip < 0 or tp.weight_decay < 0:
+            raise InputError("params.yaml", "train", "warmup, grad_clip and optimizer.weight_decay must be >= 0")
         if tp.workers < 0 or not 0 < tp.plateau_factor < 1 or tp.lr <= 0:
             raise InputError("params.yaml", "train", "workers >= 0, 0 < plateau_factor < 1, lr > 0")
         return tp
@@ -152,19 +175,39 @@ def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.Path
     return tok
 
 
-def make_optimizer(model: nn.Module, tp: TrainParams) -> torch.optim.Adam:
-    """Adam over the parameters that train (heads of tasks switched off are left out).
+def make_optimizer(model: nn.Module, tp: TrainParams) -> torch.optim.Optimizer:
+    """Adam (or AdamW) over the parameters that train (heads of tasks switched off are left out);
+    with weight decay, norms and biases are not decayed.
 
     fused=True: the same update in one kernel; on the CPU it cuts the step of the paper's
     ~390M-parameter model by several seconds (the 365M-weight fusion layer dominates)."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=tp.lr, betas=tp.betas, eps=tp.eps, fused=True)
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if tp.weight_decay > 0:
+        groups = [{"params": [p for _, p in named if p.ndim > 1], "weight_decay": tp.weight_decay},
+                  {"params": [p for _, p in named if p.ndim <= 1], "weight_decay": 0.0}]
+    else:
+        groups = [{"params": [p for _, p in named]}]
+    cls = torch.optim.AdamW if tp.optimizer == "adamw" else torch.optim.Adam
+    return cls(groups, lr=tp.lr, betas=tp.betas, eps=tp.eps, fused=True,
+               **({} if tp.weight_decay > 0 else {"weight_decay": 0.0}))
 
 
-def make_scheduler(opt: torch.optim.Optimizer, tp: TrainParams) -> torch.optim.lr_scheduler.ReduceLROnPlateau:
-    """Reduce on plateau of the monitored loss; stepped once per `plateau_every` iterations."""
+def make_scheduler(opt: torch.optim.Optimizer, tp: TrainParams) -> Any:
+    """plateau: reduce on plateau of the monitored loss, stepped once per `plateau_every`
+    iterations (the paper); cosine: per-iteration cosine decay to 0 at `iterations`. Warm-up is
+    applied on top by `warmup_factor`."""
+    if tp.schedule == "cosine":
+        return torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, tp.iterations) / tp.iterations)))
     return torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=tp.plateau_factor,
                                                       patience=tp.plateau_patience)
+
+
+def warmup_factor(step: int, warmup: int) -> float:
+    """Linear warm-up from 1/100 of the learning rate to all of it over `warmup` iterations."""
+    if warmup <= 0 or step >= warmup:
+        return 1.0
+    return 0.01 + 0.99 * step / warmup
 
 
 def fingerprint(config: ModelConfig, tp: TrainParams, data_id: str, world: int) -> str:
@@ -225,6 +268,8 @@ def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
         "token_mask": batch["token_mask"].to(device),
         "targets": [{"boxes": b.to(device), "labels": l.to(device)} for b, l in zip(batch["boxes"], batch["labels"])],
         "joints": batch["joints"].to(device),
+        "camera": batch["camera"].to(device) if "camera" in batch else None,
+        "target_boxes": batch["target_box"].to(device),
     }
 
 
@@ -276,6 +321,8 @@ def train(config: ModelConfig, tokenizer: Tokenizer, dataset: Any, collate: Call
         for task, w in (("reg", config.loss_reg), ("cls", config.loss_cls), ("vis", config.loss_vis)):
             if w == 0:
                 log.info(f"loss weight {task} = 0: that task is off (its head gets no gradient)")
+        if config.loss_ground and config.fusion != "grounded":
+            log.info(f"loss weight ground = {config.loss_ground} is unused: fusion {config.fusion} has no grounding")
     opt = make_optimizer(model, tp)
     sched = make_scheduler(opt, tp)
     fp = fingerprint(config, tp, data_id, d.world)
@@ -318,6 +365,7 @@ def train(config: ModelConfig, tokenizer: Tokenizer, dataset: Any, collate: Call
         live = Live(dir=str(live_dir), resume=bool(resumed_from), dvcyaml=None, save_dvc_exp=False, report=None)
 
     batches = Batches(dataset, collate, tp.batch_size, tp.workers, epochs[d.rank], positions[d.rank], tp.worker_start)
+    base_lrs = [g["lr"] for g in opt.param_groups]  # the scheduled rates; warm-up scales a copy
     sums: dict[str, float] = {}
     count = 0
     monitor = "vis" if config.loss_vis > 0 else "total"
@@ -327,12 +375,24 @@ def train(config: ModelConfig, tokenizer: Tokenizer, dataset: Any, collate: Call
         while step < tp.iterations:
             batch = next(batches)
             inputs = to_device(batch, device)
-            losses, _ = model(inputs["images"], inputs["tokens"], inputs["token_mask"], inputs["targets"], inputs["joints"])
+            losses, _ = model(inputs["images"], inputs["tokens"], inputs["token_mask"], inputs["targets"],
+                              inputs["joints"], camera=inputs["camera"], target_boxes=inputs["target_boxes"])
             if not torch.isfinite(losses["total"]):
                 raise FloatingPointError(f"step {step + 1}: loss {float(losses['total'])} on samples {batch['sample_id']}")
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
+            if tp.grad_clip > 0:
+                nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], tp.grad_clip)
+            ramp = warmup_factor(step, tp.warmup)
+            for g, base in zip(opt.param_groups, base_lrs):
+                g["lr"] = base * ramp if ramp < 1 else g["lr"]
             opt.step()
+            if ramp < 1:
+                for g, base in zip(opt.param_groups, base_lrs):
+                    g["lr"] = base
+            if tp.schedule == "cosine":
+                sched.step()
+                base_lrs = [g["lr"] for g in opt.param_groups]
             step += 1
             count += 1
             for k, v in losses.items():
@@ -356,7 +416,9 @@ def train(config: ModelConfig, tokenizer: Tokenizer, dataset: Any, collate: Call
             if step % tp.plateau_every == 0:
                 n = window.pop("n")
                 metric = all_mean({monitor: window[monitor] / n}, d, device)[monitor]
-                sched.step(metric)
+                if tp.schedule == "plateau":
+                    sched.step(metric)
+                    base_lrs = [g["lr"] for g in opt.param_groups]
                 if d.main:
                     log.info(f"step {step}: mean {monitor} loss over the last {int(n)} iterations {metric:.5f}, "
                              f"lr {opt.param_groups[0]['lr']:.2e}")
@@ -417,11 +479,13 @@ def read_state(path: Path) -> dict[str, Any]:
 
 
 def joint_limits(dataset: Any) -> dict[str, Any] | None:
-    """The joints' names and limits (radians) the dataset normalised by, when it has them."""
+    """The joints' names and the range (radians: the training split's min/max) the dataset
+    normalised them by, when it has them."""
     if not hasattr(dataset, "joint_names"):
         return None
     return {"names": list(dataset.joint_names), "lower": [float(v) for v in dataset.joint_lower],
-            "upper": [float(v) for v in dataset.joint_upper]}
+            "upper": [float(v) for v in dataset.joint_upper],
+            "normalisation": dataset.meta.get("joint_normalisation") if hasattr(dataset, "meta") else None}
 
 
 def write_models(models_dir: Path, model: nn.Module, config: ModelConfig, tokenizer: Tokenizer, step: int,
@@ -448,12 +512,17 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
         raise InputError("params.yaml", "train", "missing section")
     train_params = params["train"]
     tp = TrainParams.from_params(train_params)
-    probe = config_from_params(train_params, vocab_size=2)
+    board = (params.get("backgrounds") or {}).get("board") or {}
+    probe = config_from_params(train_params, vocab_size=2, board=board)
     texts = sentences(shard_dir, "train")
     tokenizer = build_tokenizer(texts, probe.max_tokens, shard_dir / "train")
-    config = config_from_params(train_params, vocab_size=len(tokenizer))
-    dataset = ShardDataset(shard_dir, "train", input_size=config.input_size, tokenizer=tokenizer,
-                           shuffle=True, seed=tp.seed, batch_size=tp.batch_size)
+    n_train = int(read_manifest(shard_dir)["splits"]["train"])
+    rows = range(min(tp.samples, n_train)) if tp.samples and tp.samples < n_train else None
+    dataset = ShardDataset(shard_dir, "train", input_size=probe.input_size, tokenizer=tokenizer,
+                           shuffle=True, seed=tp.seed, batch_size=tp.batch_size, rows=rows)
+    if rows is not None and d.main:
+        log.info(f"train.samples {tp.samples}: the first {len(rows)} of the {n_train} training samples")
+    config = config_from_params(train_params, vocab_size=len(tokenizer), image_size=dataset.image_size, board=board)
     if tuple(dataset.class_names) != tuple(config.class_names):
         raise InputError(shard_dir / "train", "class_names", f"{dataset.class_names} differ from the model's")
     manifest = json.dumps(read_manifest(shard_dir), sort_keys=True)

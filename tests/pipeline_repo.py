@@ -10,11 +10,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# The CI/quick configuration: the paper's pipeline on the first 50 samples with a tiny model.
+# The CI/quick configuration: params.yaml's pipeline on the first 50 samples with a tiny model.
 QUICK = ["subset=50", "train.backbone=resnet18", "train.iterations=20", "train.input_size=[248,136]",
          "train.workers=0", "train.checkpoint_every=10", "train.log_every=5", "train.plateau_every=10",
-         "train.language.d_model=32", "train.language.ff_dim=64", "train.visuomotor.fusion=pooled",
-         "render.workers=1"]
+         "train.warmup=5", "train.language.d_model=32", "train.language.ff_dim=64", "render.workers=1"]
 
 
 def env() -> dict[str, str]:

@@ -70,13 +70,13 @@ def reasons(tb, kind: str) -> dict[str, str]:
 
 def test_folder_is_read_with_targets_and_comment_discards(tmp_path):
     tb = read_treebank(write_tree(tmp_path / "etr"))
-    # layout 19 starts no scene; command 9013 is annotated; everything else is kept
+    # layout 19 is in no scene; command 9013 is annotated; everything else is kept
     assert sorted(tb.layouts) == [17, 18]
     assert [b.color for b in tb.layouts[17].blocks] == ["red", "green", "cyan", "blue"]  # case-insensitive
     assert sorted(tb.commands) == [9012, 9014]
     assert tb.commands[9014].text == "put the cyan pyramid on the green block"
     assert "Ambiguous reference" in reasons(tb, "command")["9013"]
-    assert "not the initial layout" in reasons(tb, "layout")["19"]
+    assert "neither the before nor the after layout" in reasons(tb, "layout")["19"]
     tables = treebank_tables(tb)
     scenes = tables["scenes"].set_index("scene_id")
     assert scenes.at[5, "target_block_id"] == 2 and (scenes.at[5, "to_x"], scenes.at[5, "to_z"]) == (0, 1)
@@ -217,8 +217,12 @@ def test_scene_whose_commands_are_all_annotated(tmp_path):
     tb = read_treebank(write_tree(tmp_path / "etr", comments_xml=comments))
     assert reasons(tb, "scene")["6"] == "no usable command left for this scene"
     assert sorted(tb.scenes) == [5]
-    # layout 18 now starts no usable scene
-    assert "not the initial layout" in reasons(tb, "layout")["18"]
+    # layout 18 now starts no usable scene, but scene 5 still ends in it: it stays, samples don't use it
+    assert "18" not in reasons(tb, "layout") and sorted(tb.layouts) == [17, 18]
+    assert tb.start_layouts() == [17]
+    tables = treebank_tables(tb)
+    assert tables["scenes"].set_index("scene_id").at[5, "after_layout_id"] == 18
+    assert set(tables["commands"].layout_id) == {17}
 
 
 def test_empty_command_text_and_bad_ids(tmp_path):

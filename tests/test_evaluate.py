@@ -23,6 +23,7 @@ from model.vocab import Tokenizer
 from pipeline import blocks, evaluate, nico_arm, shards
 from pipeline.board import Board
 from pipeline.common import InputError, load_params, rng_for
+from tests.cameras import look_at_calibration, write_calibrations
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG_W, IMG_H = 990, 540
@@ -49,23 +50,10 @@ def box_of(x: int, y: int, z: int) -> list[float]:
     return [float(x1), float(y1), float(x1 + 60), float(y1 + 45)]
 
 
-def look_at_calibration(board: Board) -> dict[str, Any]:
-    """A camera 0.5 m in front of and above the board looking at its centre (1920 x 1080)."""
-    centre = np.array([board.side / 2, board.side / 2, 0.0])
-    eye = centre + np.array([0.0, 0.45, 0.35])
-    z = (centre - eye) / np.linalg.norm(centre - eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # board -> camera rotation (rows: camera axes)
-    rvec = cv2.Rodrigues(R)[0].ravel()
-    tvec = -R @ eye
-    K = [[1385.0, 0.0, 964.3], [0.0, 1382.5, 536.8], [0.0, 0.0, 1.0]]
-    return {"K": K, "dist": [0.0] * 5, "rvec": rvec.tolist(), "tvec": tvec.tolist(), "image_size": [1920, 1080]}
-
-
-def make_inputs(root: Path) -> dict[str, Path]:
-    """data/etr, data/renders, data/ik, data/calibration fixtures, then the real shards stage."""
+def make_inputs(root: Path, distinct_targets: bool = False) -> dict[str, Path]:
+    """data/etr, data/renders, data/ik, data/calibration fixtures, then the real shards stage.
+    distinct_targets: the two samples (sentences) of a layout and background name different blocks
+    of the same image (else each target is drawn at random)."""
     etr, rdir, ik, cal = root / "etr", root / "renders", root / "ik", root / "calibration"
     for d in (etr, rdir, ik, cal):
         d.mkdir(parents=True, exist_ok=True)
@@ -77,7 +65,7 @@ def make_inputs(root: Path) -> dict[str, Path]:
         for bg in BGS:
             for v in range(2):
                 sid = f"L{lid}_{bg}_v{v}"
-                t = int(rng_for(5, sid).integers(0, len(bl)))
+                t = v if distinct_targets else int(rng_for(5, sid).integers(0, len(bl)))
                 if lid == 2 and t == 0:
                     t = 2  # block 0 sits under block 2: hidden, not a target
                 s, c = bl[t][0], bl[t][1]
@@ -116,14 +104,14 @@ def make_inputs(root: Path) -> dict[str, Path]:
                 grid.append(dict(x=x, y=y, z=z, step="D", q=(lo + qn * (hi - lo)).tolist(), q_norm=qn.tolist(),
                                  error_m=0.0, reachable=True))
     pd.DataFrame(grid).to_parquet(ik / "grid.parquet", index=False)
-    (cal / "bg12.json").write_text(json.dumps(look_at_calibration(Board.from_params(board_params()))))
+    write_calibrations(cal, BGS, Board.from_params(board_params()))
     params = {"seed": 3, "subset": 0, "backgrounds": {"ids": BGS, "val": VAL}, "ik": {"target": "grid"},
               "shards": dict(rows_per_file=4, row_group_size=2, shuffle=True, min_target_visible=0.0, compression="zstd")}
-    shards.run(params, etr_dir=etr, renders_dir=rdir, ik_dir=ik, out_dir=root / "shards")
+    shards.run(params, etr_dir=etr, renders_dir=rdir, ik_dir=ik, out_dir=root / "shards", calib_dir=cal)
     return {"etr": etr, "ik": ik, "calibration": cal, "shards": root / "shards"}
 
 
-def tiny_model(models_dir: Path, shard_dir: Path) -> Path:
+def tiny_model(models_dir: Path, shard_dir: Path, normalisation: str | None = "train_minmax") -> Path:
     from model.data import joint_limits, sentences
 
     tok = Tokenizer.build(sentences(shard_dir, "train"))
@@ -134,7 +122,7 @@ def tiny_model(models_dir: Path, shard_dir: Path) -> Path:
     model = build_model(cfg).eval()
     names, lo, hi = joint_limits(shard_dir)
     save_model(models_dir / "model.pt", model, cfg, tok, step=5,
-               joints={"names": list(names), "lower": lo.tolist(), "upper": hi.tolist()})
+               joints={"names": list(names), "lower": lo.tolist(), "upper": hi.tolist(), "normalisation": normalisation})
     return models_dir
 
 
@@ -196,7 +184,8 @@ def test_constant_control_is_the_train_mean(built):
 
 def test_reports_written(built):
     rep = built["reports"]
-    for name in ("per_class", "per_cell", "per_joint", "mse_by_blocks", "reach_by_same_class", "predictions"):
+    for name in ("per_class", "per_cell", "per_joint", "mse_by_blocks", "reach_by_same_class", "predictions",
+                 "per_background"):
         assert (rep / "evaluate" / f"{name}.csv").stat().st_size > 0
     cells = pd.read_csv(rep / "evaluate" / "per_cell.csv")
     assert len(cells) == 64 and cells["instances"].sum() == 24
@@ -213,8 +202,33 @@ def test_reports_written(built):
     assert "0.9130" in page and "-0.3263" in page  # the paper's figures beside ours
 
 
+def test_per_background_and_training_rows(built, tmp_path):
+    """evaluate.max_samples takes the first validation rows; train_samples adds the training rows'
+    figures beside them, per background too."""
+    params = stage_params()
+    params["evaluate"] = {**EVAL, "max_samples": 6, "train_samples": 4}
+    m = evaluate.run(params, shard_dir=built["shards"], models_dir=built["models"], etr_dir=built["etr"],
+                     ik_dir=built["ik"], calib_dir=built["calibration"], reports_dir=tmp_path, progress=False)
+    assert m["samples"] == 6 and m["evaluated"] == {"val_samples": 6, "val_samples_in_split": 10, "train_samples": 4}
+    assert m["train_split"]["samples"] == 4 and m["val_split"]["mse"] == m["visuomotor"]["mse"]
+    pb = pd.read_csv(tmp_path / "evaluate" / "per_background.csv")
+    assert set(pb["split"]) == {"val", "train"} and pb.groupby("split")["samples"].sum().to_dict() == {"train": 4, "val": 6}
+    preds = pd.read_csv(tmp_path / "evaluate" / "predictions.csv")
+    assert preds["sample_id"].tolist() == evaluate.read_split_meta(built["shards"], "val")["sample_id"].tolist()[:6]
+    val = pb[pb["split"] == "val"].iloc[0]
+    assert val["mse"] == pytest.approx(preds["sq_error"].mean(), rel=1e-6)
+    assert "Fitting and generalising" in (tmp_path / "index.html").read_text()
+
+
+def test_refuses_a_model_of_another_joint_normalisation(built, tmp_path):
+    models = tiny_model(tmp_path / "models", built["shards"], normalisation=None)
+    with pytest.raises(InputError, match="normalised"):
+        evaluate.run(stage_params(), shard_dir=built["shards"], models_dir=models, etr_dir=built["etr"],
+                     ik_dir=built["ik"], calib_dir=built["calibration"], reports_dir=tmp_path / "r", progress=False)
+
+
 def test_shuffled_path_equals_forward(built):
-    """The hook path (backbone features reused) gives the model's own joints for the same sentences."""
+    """The alt-sentence path (image features reused) gives the model's own joints for the same sentences."""
     from model.data import ShardDataset, collate
 
     model = load(built["models"])

@@ -11,8 +11,8 @@ import pytest
 
 from pipeline import experiments
 from pipeline.common import InputError
-from pipeline.experiments import (ExpResult, ABLATION_ROWS, EVAL_METRICS, TRAIN_METRICS, ablation_specs, ablation_table,
-                                  backbone_specs, backbone_table, mean_std, parse_exp_show)
+from pipeline.experiments import (ExpResult, ABLATION_ROWS, EVAL_METRICS, PAPER_PROFILE, TRAIN_METRICS, ablation_specs,
+                                  ablation_table, backbone_specs, backbone_table, mean_std, paper_specs, parse_exp_show)
 from tests.pipeline_repo import dvc, make_repo, quick_args, run, shared_cache
 
 # Two iterations are enough for the machinery; the upstream stages come from the run cache.
@@ -31,6 +31,20 @@ def test_ablation_specs_are_the_papers_four_rows_per_seed():
     for s in specs:
         assert _kv(s)["train.seed"] == str(s.seed) and _kv(s)["subset"] == "50"
         assert re.fullmatch(r"abl-[a-z-]+-s\d", s.name)
+
+
+def test_studies_run_in_the_papers_profile_unless_told_cpu():
+    """params.yaml is the CPU profile: a study sets the paper's configuration back, -S still wins."""
+    paper = _kv(paper_specs([0])[0])
+    assert paper["train.backbone"] == "resnet152" and paper["train.input_size"] == "[990,540]"
+    assert paper["train.visuomotor.fusion"] == "paper" and paper["train.optimizer.lr"] == "1e-05"
+    assert paper["train.iterations"] == "32000" and paper["train.batch_size"] == "1" and paper["train.seed"] == "0"
+    assert set(PAPER_PROFILE) <= set(paper)
+    abl = _kv(ablation_specs([1])[0])
+    assert abl["train.backbone"] == "resnet152" and abl["train.seed"] == "1"
+    cpu = _kv(ablation_specs([0], profile="cpu")[0])
+    assert "train.backbone" not in cpu and set(cpu) == {"train.loss.reg", "train.loss.cls", "train.loss.vis", "train.seed"}
+    assert _kv(paper_specs([0], ["train.iterations=5"])[0])["train.iterations"] == "5"
 
 
 def test_a_study_refuses_overrides_of_its_own_keys():

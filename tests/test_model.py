@@ -191,3 +191,74 @@ def test_pretrained_backbone_weights(tmp_path):
     torch.save(torchvision.models.resnet34(weights=None).state_dict(), tmp_path / "r34.pth")
     with pytest.raises(InputError, match="r34.pth"):
         build_backbone("resnet18", pretrained=tmp_path / "r34.pth")
+
+
+# ----------------------------------------------------------------------------- the CPU recipe's parts
+
+
+def _camera(n: int) -> torch.Tensor:
+    """A camera 0.5 m above and in front of the board (fx, fy, cx, cy, R, t) for SIZE images."""
+    from model.data import camera_vector
+    from model.predict import scaled_camera
+    from pipeline.board import Board
+    from tests.cameras import look_at_calibration
+
+    cam = camera_vector(scaled_camera(look_at_calibration(Board()), (990, 540)))
+    return torch.from_numpy(cam)[None].repeat(n, 1)
+
+
+def test_group_norm_everywhere_and_scaled_anchors():
+    cfg = config_from_params({"backbone": "resnet18", "input_size": [496, 272], "norm": "group", "fpn_channels": 64,
+                              "anchors": {"sizes": [30, 53, 90, 100, 150], "ratios": [0.5, 1, 1.5],
+                                          "scales": [1, 1.26, 1.587], "scale_with_input": True}}, vocab_size=12)
+    assert cfg.anchor_sizes == pytest.approx([30 * 496 / 990, 53 * 496 / 990, 90 * 496 / 990, 100 * 496 / 990,
+                                              150 * 496 / 990], abs=1e-3)
+    model = build_model(cfg)
+    kinds = {type(m).__name__ for m in model.modules()}
+    assert "GroupNorm" in kinds and "BatchNorm2d" not in kinds and "FrozenBatchNorm2d" not in kinds
+    with pytest.raises(ValueError, match="group"):
+        build_backbone("mobilenet_v2", norm="group")
+
+
+def test_smooth_l1_beta_is_the_configured_one():
+    torch.manual_seed(0)
+    images, tokens, mask, targets, joints = batch()
+    losses = {}
+    for beta in (1.0 / 9.0, 1.0):
+        torch.manual_seed(0)
+        model = build_model(tiny(smooth_l1_beta=beta, loss_cls=0.0, loss_vis=0.0)).train()
+        losses[beta] = float(model(images, tokens, mask, targets, joints)[0]["reg"])
+    assert losses[1.0 / 9.0] > losses[1.0]  # a smaller beta: the L1 part starts earlier (larger loss)
+
+
+def test_grounded_head_trains_and_follows_the_camera():
+    torch.manual_seed(0)
+    cfg = tiny(fusion="grounded", camera=True, norm="group", fpn_channels=32, loss_ground=1.0, replay=16,
+               replay_batch=4)
+    model = build_model(cfg).train()
+    images, tokens, mask, targets, joints = batch()
+    target_boxes = torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]])
+    losses, pred = model(images, tokens, mask, targets, joints, camera=_camera(2), target_boxes=target_boxes)
+    assert set(losses) == {"reg", "cls", "vis", "ground", "replay", "total"}
+    assert torch.allclose(losses["total"], sum(losses[k] for k in ("reg", "cls", "vis", "ground", "replay")))
+    losses["total"].backward()
+    assert model.visuomotor.tower.query.weight.grad is not None
+    with pytest.raises(ValueError, match="target_boxes"):
+        model(images, tokens, mask, targets, joints, camera=_camera(2))
+    model.eval()
+    with torch.no_grad():
+        _, a = model(list(images), tokens, mask, camera=_camera(2))
+        moved = _camera(2)
+        moved[:, 13] += 0.05  # the board 5 cm to the side: the same pixels are other cells
+        _, b = model(list(images), tokens, mask, camera=moved)
+        _, c, alt = model(list(images), tokens, mask, camera=_camera(2), alt_tokens=tokens, alt_mask=mask)
+    assert torch.equal(a, c) and torch.equal(a, alt)
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="camera"):
+        with torch.no_grad():
+            model(list(images), tokens, mask)
+
+
+def test_loss_ground_is_unused_without_the_grounded_head():
+    model = build_model(tiny(fusion="pooled", pooled_size=(3, 4), loss_ground=1.0))
+    assert model.loss_weights.ground == 0.0

@@ -20,6 +20,7 @@ from pipeline.noise import NoiseRanges
 from pipeline import blocks, nico_arm
 from pipeline.common import InputError, rng_for
 from pipeline import shards
+from tests.cameras import write_calibrations
 
 IMG_W, IMG_H = 990, 540
 BGS = ["bg00", "bg01", "bg02"]
@@ -132,11 +133,13 @@ def make_inputs(root: Path, variants: int = 2, flag_style: str = "null", hidden_
                     grid.append(dict(x=x, y=y, z=z, step=st, q=q.tolist(), q_norm=qn.tolist(),
                                      error_m=0.02 if bad else 0.0003, reachable=not bad))
     pd.DataFrame(grid).to_parquet(ik / "grid.parquet", index=False)
-    return {"etr": etr, "renders": rdir, "ik": ik, "out": root / "shards"}
+    write_calibrations(root / "calibration", BGS)
+    return {"etr": etr, "renders": rdir, "ik": ik, "out": root / "shards", "calibration": root / "calibration"}
 
 
 def run_stage(dirs: dict[str, Path], params: dict[str, Any]) -> dict[str, Any]:
-    return shards.run(params, etr_dir=dirs["etr"], renders_dir=dirs["renders"], ik_dir=dirs["ik"], out_dir=dirs["out"])
+    return shards.run(params, etr_dir=dirs["etr"], renders_dir=dirs["renders"], ik_dir=dirs["ik"], out_dir=dirs["out"],
+                      calib_dir=dirs["calibration"])
 
 
 def read_split(out: Path, split: str) -> pd.DataFrame:
@@ -177,6 +180,52 @@ def test_split_counts_and_exclusions(built: tuple[dict[str, Path], dict[str, Any
     assert [e["rows"] for e in man["files"]["train"]] == [10, 9]  # 24 train - 4 unreachable - 1 hidden
 
 
+def test_joints_normalised_by_the_training_splits_min_max(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
+    """The original code's normalisation: min/max of the training labels in the metadata, the
+    training rows spanning exactly [0, 1]; validation rows use the same range."""
+    dirs, man = built
+    train, val = read_split(dirs["out"], "train"), read_split(dirs["out"], "val")
+    q = np.stack(train["joints"].map(np.asarray)).astype(float)
+    lo = q.min(0)
+    flat = q.max(0) - lo < 1e-6  # a joint that never moves keeps a 1 rad range (no division by 0)
+    assert flat.any() and not flat.all()  # the fixture has both kinds
+    hi = np.where(flat, lo + 1.0, q.max(0))
+    for split in ("train", "val"):
+        for f in sorted((dirs["out"] / split).glob("*.parquet")):
+            md = json.loads(pq.read_schema(f).metadata[shards.METADATA_KEY])
+            assert md["joint_normalisation"] == "train_minmax"
+            np.testing.assert_allclose(md["joint_min"], lo, atol=1e-6)
+            np.testing.assert_allclose(md["joint_max"], hi, atol=1e-6)
+            assert md["joint_lower"] == list(nico_arm.JOINT_LOWER)  # the limits stay beside them
+            assert set(md["cameras"]) == set(train["background_id"]) | set(val["background_id"])
+    qn = np.stack(train["joints_norm"].map(np.asarray))
+    np.testing.assert_allclose(qn.min(0), 0.0, atol=1e-6)
+    np.testing.assert_allclose(qn.max(0)[~flat], 1.0, atol=1e-6)
+    assert man["joints"]["normalisation"] == "train_minmax"
+    vq = np.stack(val["joints"].map(np.asarray)).astype(float)
+    np.testing.assert_allclose(np.stack(val["joints_norm"].map(np.asarray)), (vq - lo) / (hi - lo), atol=1e-5)
+
+
+def test_cameras_in_the_metadata_project_like_the_renderer(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
+    """Each background's camera: K scaled to the stored image size, R and t from rvec/tvec."""
+    from pipeline.ar_render import scale_intrinsics
+
+    dirs, _ = built
+    md = json.loads(pq.read_schema(sorted((dirs["out"] / "train").glob("*.parquet"))[0]).metadata[shards.METADATA_KEY])
+    for bg, cam in md["cameras"].items():
+        c = json.loads((dirs["calibration"] / f"{bg}.json").read_text())
+        np.testing.assert_allclose(cam["K"], scale_intrinsics(np.asarray(c["K"]), c["image_size"], md["image_size"]))
+        np.testing.assert_allclose(cam["R"], cv2.Rodrigues(np.asarray(c["rvec"]))[0], atol=1e-12)
+        np.testing.assert_allclose(cam["t"], c["tvec"])
+
+
+def test_missing_calibration_names_the_file(tmp_path: Path) -> None:
+    dirs = make_inputs(tmp_path)
+    (dirs["calibration"] / f"{BGS[0]}.json").unlink()
+    with pytest.raises(InputError, match=f"{BGS[0]}.json"):
+        run_stage(dirs, fixture_params())
+
+
 def test_row_contents_match_inputs(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
     dirs, _ = built
     df = read_split(dirs["out"], "train").set_index("sample_id")
@@ -184,6 +233,8 @@ def test_row_contents_match_inputs(built: tuple[dict[str, Path], dict[str, Any]]
     grid = pd.read_parquet(dirs["ik"] / "grid.parquet")
     grid = grid[grid["step"] == "D"].set_index(["x", "y", "z"])
     renders = pd.concat([pd.read_parquet(dirs["renders"] / f"{bg}.parquet") for bg in BGS]).set_index("sample_id")
+    md = json.loads(pq.read_schema(sorted((dirs["out"] / "train").glob("*.parquet"))[0]).metadata[shards.METADATA_KEY])
+    lo, hi = np.asarray(md["joint_min"]), np.asarray(md["joint_max"])
     for sid, r in df.iterrows():
         b = lay.loc[(r.layout_id, r.target_block_id)]
         cell = (int(b["x"]), int(b["y"]), int(b["z"]))
@@ -191,7 +242,7 @@ def test_row_contents_match_inputs(built: tuple[dict[str, Path], dict[str, Any]]
         assert tuple(r.target_cell) == cell
         g = grid.loc[cell]
         np.testing.assert_allclose(r.joints, g.q, atol=1e-6)
-        np.testing.assert_allclose(r.joints_norm, g.q_norm, atol=1e-6)
+        np.testing.assert_allclose(r.joints_norm, (np.asarray(r.joints, float) - lo) / (hi - lo), atol=1e-5)
         np.testing.assert_allclose(r.target_box, _box_of(*cell))
         src = renders.loc[sid]
         assert r.image == src.image  # JPEG bytes passed through untouched

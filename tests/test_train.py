@@ -178,6 +178,44 @@ def test_plateau_reduces_the_learning_rate(tmp_path):
     assert out.lr == pytest.approx(1e-13)
 
 
+def test_warmup_then_cosine_decay(tmp_path):
+    """The CPU recipe's schedule: linear warm-up from lr / 100, then cosine to 0 at `iterations`."""
+    from pipeline.train import warmup_factor
+
+    assert warmup_factor(0, 10) == pytest.approx(0.01) and warmup_factor(5, 10) == pytest.approx(0.505)
+    assert warmup_factor(10, 10) == 1.0 and warmup_factor(3, 0) == 1.0
+    tok = tokenizer_for(2)
+    tp = tiny_params(iterations=8, lr=1e-3, schedule="cosine", warmup=2, optimizer="adamw", weight_decay=0.1,
+                     grad_clip=1.0, checkpoint_every=100)
+    out = train(tiny_config(len(tok)), tok, FakeShards(2, tok), collate, tp,
+                tmp_path / "m", tmp_path / "s", tmp_path / "l", data_id="fake")
+    assert out.lr == pytest.approx(0.0, abs=1e-12)  # cosine reaches 0 at the last iteration
+    lrs = [float(line.split("\t")[-1]) for line in
+           (tmp_path / "l" / "plots" / "metrics" / "train" / "lr.tsv").read_text().splitlines()[1:]]
+    assert lrs == sorted(lrs, reverse=True) and lrs[0] < 1e-3
+
+
+def test_adamw_leaves_norms_and_biases_undecayed():
+    from pipeline.train import make_optimizer
+
+    model = build_model(tiny_config(5))
+    opt = make_optimizer(model, tiny_params(optimizer="adamw", weight_decay=0.05))
+    assert isinstance(opt, torch.optim.AdamW)
+    decayed, plain = opt.param_groups
+    assert decayed["weight_decay"] == 0.05 and plain["weight_decay"] == 0.0
+    assert all(p.ndim > 1 for p in decayed["params"]) and all(p.ndim <= 1 for p in plain["params"])
+    assert make_optimizer(model, tiny_params()).param_groups[0]["weight_decay"] == 0.0  # the paper's Adam
+
+
+def test_bad_schedule_params_name_the_key():
+    with pytest.raises(InputError, match="train.schedule"):
+        TrainParams.from_params({"schedule": "linear"})
+    with pytest.raises(InputError, match="optimizer.name"):
+        TrainParams.from_params({"optimizer": {"name": "sgd"}})
+    with pytest.raises(InputError, match="train.samples"):
+        TrainParams.from_params({"samples": -1})
+
+
 def test_stage_on_real_shards(tmp_path):
     """pipeline.train.run() end to end on shards written by the shards stage's own fixtures
     (ShardDataset, DataLoader worker, vocabulary from the train sentences)."""
