@@ -73,6 +73,10 @@ def sentence(i: int) -> str:
     return f"pick up the {COLOURS[i % 4]} block on the {'left' if i % 2 else 'right'}"
 
 
+# every ShardDataset item carries its camera (fx, fy, cx, cy, R, t); the tiny models ignore it
+CAMERA = torch.tensor([714.0, 691.0, 497.0, 268.0, 1, 0, 0, 0, -1, 0, 0, 0, -1, -0.12, 0.12, 0.6])
+
+
 def make_item(i: int, tokenizer: Tokenizer) -> dict:
     """A grey image with 1-3 coloured rectangles; the target's box position sets the joints."""
     rng = rng_for(0, "fake item", i)
@@ -92,7 +96,8 @@ def make_item(i: int, tokenizer: Tokenizer) -> dict:
     return dict(image=image, boxes=torch.tensor(boxes), labels=torch.tensor(labels), joints=joints,
                 joints_rad=joints * 2 - 1, target_box=torch.tensor(b), target_label=labels[0],
                 target_cell=torch.tensor([i % 8, i % 7, 0]), sample_id=f"S{i:03d}", sentence=s,
-                variant=i % 4, n_blocks=len(boxes), tokens=torch.tensor(tokenizer.encode(s)))
+                variant=i % 4, n_blocks=len(boxes), tokens=torch.tensor(tokenizer.encode(s)),
+                background_id="bg00", camera=CAMERA)
 
 
 def tokenizer_for(n: int) -> Tokenizer:
@@ -235,7 +240,12 @@ def test_stage_on_real_shards(tmp_path):
 
     assert model.tokenizer == Tokenizer.build(sentences(dirs["out"], "train"))
     assert model.config.input_size == SIZE and model.step == 3
-    assert model.joint_limits["names"] == list(JOINT_NAMES) and model.joint_limits["lower"][0] == pytest.approx(JOINT_LOWER[0])
+    from model.data import joint_limits
+
+    _, lo, hi = joint_limits(dirs["out"])  # the training split's min/max, not the joint limits
+    assert model.joint_limits["names"] == list(JOINT_NAMES) and model.joint_limits["normalisation"] == "train_minmax"
+    assert model.joint_limits["lower"] == pytest.approx(lo.tolist()) and model.joint_limits["upper"] == pytest.approx(hi.tolist())
+    assert lo[0] > JOINT_LOWER[0]
     params["train"]["language"]["max_tokens"] = 2
     with pytest.raises(InputError, match="max_tokens"):
         run(params, dirs["out"], tmp_path / "m2", tmp_path / "s2", tmp_path / "l2")
