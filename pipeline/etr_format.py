@@ -211,9 +211,9 @@ class _Source:
         try:
             with zipfile.ZipFile(self.path) as zf:
                 return zf.read(self._zip_names[name])
-        # a damaged member fails with any of these (CRC, deflate stream, truncation, encryption)
-        except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError,
-                ValueError) as e:
+        # a damaged member fails with any of these (CRC, deflate stream, truncation, encryption;
+        # an unsupported compression method raises a subclass of RuntimeError)
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, ValueError) as e:
             raise InputError(self.label(name), name, f"cannot be read from the archive: {e}") from None
 
 
