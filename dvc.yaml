@@ -11,6 +11,10 @@ stages:
       - pipeline/samples.py
       - pipeline/blocks.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/etr.py
+      - pipeline/params/backgrounds.py
     params:
       - seed
       - subset
@@ -29,6 +33,9 @@ stages:
       - pipeline/board.py
       - pipeline/nico_arm.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/backgrounds.py
     params:
       - seed
       - backgrounds.source
@@ -56,6 +63,10 @@ stages:
         - pipeline/calibration.py
         - pipeline/board.py
         - pipeline/common.py
+        - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+        - pipeline/params/reader.py
+        - pipeline/params/backgrounds.py
+        - pipeline/params/calibrate.py
         - data/backgrounds/${item}.png
         - data/backgrounds/views
       params:
@@ -77,6 +88,10 @@ stages:
         - pipeline/blocks.py
         - pipeline/noise.py
         - pipeline/common.py
+        - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+        - pipeline/params/reader.py
+        - pipeline/params/backgrounds.py
+        - pipeline/params/render.py
         - data/etr/samples.parquet
         - data/etr/layouts.parquet
         - data/calibration/${item}.json
@@ -104,6 +119,11 @@ stages:
       - pipeline/board.py
       - pipeline/noise.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/backgrounds.py
+      - pipeline/params/render.py
+      - pipeline/params/ik.py
       # read only with ik.target: actual (per-sample noisy targets)
       - data/etr/samples.parquet
       - data/etr/layouts.parquet
@@ -123,6 +143,12 @@ stages:
     deps:
       - pipeline/shards.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/backgrounds.py
+      - pipeline/params/render.py
+      - pipeline/params/ik.py
+      - pipeline/params/shards.py
       - pipeline/blocks.py
       - pipeline/nico_arm.py
       - pipeline/noise.py
@@ -148,6 +174,10 @@ stages:
     deps:
       - pipeline/train.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/backgrounds.py
+      - pipeline/params/train.py
       - pipeline/blocks.py
       - model/network.py
       - model/language.py
@@ -185,6 +215,11 @@ stages:
       - pipeline/etr_format.py     # model/predict.py reads sentences like the etr stage
       - pipeline/etr_language.py
       - pipeline/common.py
+      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
+      - pipeline/params/reader.py
+      - pipeline/params/backgrounds.py
+      - pipeline/params/ik.py
+      - pipeline/params/evaluate.py
       - pipeline/board.py
       - pipeline/robot.py
       - pipeline/nico_arm.py

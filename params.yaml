@@ -17,6 +17,8 @@ etr:
     commands_per_scene: [3, 5]
     commented_fraction: 0.03   # commands annotated as faulty in comments.xml
     fully_commented_scenes: 8  # scenes whose every command is annotated (exercises the scene discard)
+    dead_end_scenes: 25        # scenes from a chain layout to a layout that starts no scene (a real treebank's structure)
+    unused_layouts: 10         # layouts in no scene (discarded by the reader, as a real treebank's would be)
     density: {centre: 4.0, corners: 4.0, width: 1.3}  # cell weights 1 + centre bump + corner bumps (paper: ~5x densest/sparsest)
     # Instances per class in the paper's validation set (its class table): the class mix to match.
     class_weights:

@@ -22,13 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import calibration as cal  # noqa: E402
 from pipeline.board import Board  # noqa: E402
-from pipeline.common import load_params  # noqa: E402
+from pipeline.params.all_sections import load_all_params  # noqa: E402
 
 TARGETS = {"rot_deg": 0.3, "trans_mm": 3.0, "rmse_px": 0.5, "straight_px": 1.0}
 
 
 def main() -> None:
-    params = load_params()
+    params = load_all_params()
     board = Board.from_params(params["backgrounds"]["board"])
     ids = params["backgrounds"]["ids"]
     bg, cdir = Path("data/backgrounds"), Path("data/calibration")

@@ -12,12 +12,12 @@ import pandas as pd
 
 from pipeline import ik
 from pipeline import robot as rb
-from pipeline.common import load_params
 from pipeline.noise import NoiseRanges
+from pipeline.params.all_sections import load_all_params
 
 
 def main(n: int = 600) -> None:
-    params = load_params()
+    params = load_all_params()
     p = ik.IKParams.from_params(params)
     robot = rb.Robot.from_params(params)
     t = time.perf_counter()

@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import data  # noqa: E402
 from pipeline import blocks, nico_arm, shards  # noqa: E402
-from pipeline.common import load_params, rng_for  # noqa: E402
+from pipeline.common import rng_for  # noqa: E402
+from pipeline.params.all_sections import load_all_params
 
 W, H = 990, 540
 
@@ -97,7 +98,7 @@ def build_synthetic(root: Path, n: int, quality: int, seed: int) -> Path:
     grid = [dict(x=x, y=y, z=z, step="D", q=(lo + 0.5 * (hi - lo)).tolist(), q_norm=[0.5] * 6,
                  error_m=0.0002, reachable=True) for x in range(8) for y in range(8) for z in range(8)]
     pd.DataFrame(grid).to_parquet(root / "ik" / "grid.parquet", index=False)
-    params = load_params()
+    params = load_all_params()
     params = {**params, "backgrounds": {**params["backgrounds"], "ids": bgs}, "ik": {"target": "grid"}}
     shards.run(params, etr_dir=root / "etr", renders_dir=root / "renders", ik_dir=root / "ik", out_dir=root / "shards",
                calib_dir=root / "calibration")
@@ -146,7 +147,7 @@ def main() -> None:
         shard_dir, source = args.shards, f"{args.shards} (pipeline output)"
     else:
         tmp = tempfile.TemporaryDirectory(prefix="loader_bench_")
-        quality = int(load_params().get("render", {}).get("jpeg_quality", 90))
+        quality = int(load_all_params().get("render", {}).get("jpeg_quality", 90))
         print(f"{args.shards} not built: making {args.synthetic} synthetic samples (JPEG quality {quality}) ...", flush=True)
         shard_dir = build_synthetic(Path(tmp.name), args.synthetic, quality, seed=0)
         source = f"synthetic, {args.synthetic} samples, JPEG quality {quality}"

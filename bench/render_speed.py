@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline import ar_render as ar  # noqa: E402
-from pipeline.common import load_params  # noqa: E402
+from pipeline.params.all_sections import load_all_params  # noqa: E402
 
 FULL_SET = 37_500
 BACKGROUNDS = 15
@@ -65,7 +65,7 @@ def main() -> None:
     ap.add_argument("--pool-samples", type=int, default=240, help="samples through the pool")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    params = load_params(REPO / "params.yaml")
+    params = load_all_params(REPO / "params.yaml")
     cfg = ar.RenderConfig.from_params(params)
     seed = int(params["seed"])
     photo, calib, specs, where = load_inputs(cfg, seed, max(args.samples, args.pool_samples))

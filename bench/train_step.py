@@ -30,13 +30,14 @@ def build(backbone: str, variant: str, size: tuple[int, int], device):
 
     from model.config import ModelConfig
     from model.network import build_baseline_retinanet, build_model
+    from pipeline.params.all_sections import load_all_params
     from pipeline.train import TrainParams, make_optimizer
 
     torch.manual_seed(0)
     fusion = "pooled" if variant == "pooled" else "paper"
     cfg = ModelConfig(backbone=backbone, input_size=size, vocab_size=200, fusion=fusion)
     model = (build_baseline_retinanet(cfg) if variant == "retinanet" else build_model(cfg)).to(device).train()
-    opt = make_optimizer(model, TrainParams())  # the stage's optimiser (fused Adam) for every model
+    opt = make_optimizer(model, TrainParams.from_params(load_all_params()["train"]))  # the stage's optimiser
     w, h = size
     image = torch.rand(1, 3, h, w, device=device)
     scale = torch.tensor([w / 990, h / 540, w / 990, h / 540], device=device)

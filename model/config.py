@@ -19,7 +19,10 @@ ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned 
 
 @dataclass
 class ModelConfig:
-    """Everything needed to build the network (and nothing about how it is trained)."""
+    """Everything needed to build the network (and nothing about how it is trained).
+
+    The defaults describe the paper's network for library use (`ModelConfig(vocab_size=...)`);
+    the pipeline never falls back on them: `config_from_params` takes every value from params.yaml."""
 
     backbone: str = "resnet152"
     input_size: tuple[int, int] = (990, 540)  # (width, height): every image is resized to this
@@ -35,7 +38,7 @@ class ModelConfig:
     smooth_l1_beta: float = 1.0 / 9.0  # keras-retinanet's sigma 3 (torchvision's smooth_l1: 1.0)
     # Language encoder (Transformer over token ids; id 0 is padding).
     vocab_size: int = 2
-    max_tokens: int = 48
+    max_tokens: int = 64
     d_model: int = 128
     heads: int = 4
     layers: int = 2
@@ -156,57 +159,33 @@ class ModelConfig:
         return cls(**d)
 
 
-def config_from_params(train: dict[str, Any], vocab_size: int, image_size: tuple[int, int] = (990, 540),
-                       board: dict[str, Any] | None = None) -> ModelConfig:
-    """The model config from params.yaml's `train` section (keys documented there), the stored
+def config_from_params(train: dict[str, Any], vocab_size: int, image_size: tuple[int, int],
+                       board: dict[str, Any]) -> ModelConfig:
+    """The model config from params.yaml's `train` section (keys documented there; every one is
+    required: params.yaml, not this class's defaults, is the pipeline's one source), the stored
     image size and the board geometry (`backgrounds.board`)."""
-    lang = train.get("language", {})
-    vm = train.get("visuomotor", {})
-    anchors = train.get("anchors", {})
-    loss = train.get("loss", {})
-    board = board or {}
-    default = ModelConfig()
-    input_size = tuple(train.get("input_size", default.input_size))
-    sizes = tuple(anchors.get("sizes", default.anchor_sizes))
-    if anchors.get("scale_with_input", False):
+    lang, vm, anchors, loss = train["language"], train["visuomotor"], train["anchors"], train["loss"]
+    input_size = tuple(int(v) for v in train["input_size"])
+    sizes = tuple(float(v) for v in anchors["sizes"])
+    if anchors["scale_with_input"]:
         # the tuned sizes are pixels of a 990-wide image: keep them the same fraction of the image
-        sizes = tuple(round(float(v) * input_size[0] / ANCHOR_REFERENCE_WIDTH, 3) for v in sizes)
+        sizes = tuple(round(v * input_size[0] / ANCHOR_REFERENCE_WIDTH, 3) for v in sizes)
     return ModelConfig(
-        backbone=train.get("backbone", default.backbone),
-        input_size=input_size,
-        size_divisible=train.get("size_divisible", default.size_divisible),
-        norm=train.get("norm", default.norm),
-        trainable_layers=train.get("trainable_layers", default.trainable_layers),
-        fpn_channels=int(train.get("fpn_channels", default.fpn_channels)),
-        smooth_l1_beta=float(train.get("smooth_l1_beta", default.smooth_l1_beta)),
-        anchor_sizes=sizes,
-        anchor_ratios=tuple(anchors.get("ratios", default.anchor_ratios)),
-        anchor_scales=tuple(anchors.get("scales", default.anchor_scales)),
-        vocab_size=vocab_size,
-        max_tokens=lang.get("max_tokens", default.max_tokens),
-        d_model=lang.get("d_model", default.d_model),
-        heads=lang.get("heads", default.heads),
-        layers=lang.get("layers", default.layers),
-        ff_dim=lang.get("ff_dim", default.ff_dim),
-        dropout=lang.get("dropout", default.dropout),
-        visual_nodes=vm.get("visual_nodes", default.visual_nodes),
-        semantic_nodes=vm.get("semantic_nodes", default.semantic_nodes),
-        hidden=tuple(vm.get("hidden", default.hidden)),
-        fusion=vm.get("fusion", default.fusion),
-        pooled_size=tuple(vm.get("pooled_size", default.pooled_size)),
-        camera=bool(vm.get("camera", default.camera)),
-        teacher_forcing=float(vm.get("teacher_forcing", default.teacher_forcing)),
-        feature_dim=int(vm.get("feature_dim", default.feature_dim)),
-        replay=int(vm.get("replay", default.replay)),
-        replay_batch=int(vm.get("replay_batch", default.replay_batch)),
-        image_size=tuple(int(v) for v in image_size),
-        square_size=float(board.get("square_size", default.square_size)),
-        block_size=float(board.get("block_size", default.block_size)),
-        levels=int(board.get("levels", default.levels)),
-        loss_reg=float(loss.get("reg", default.loss_reg)),
-        loss_cls=float(loss.get("cls", default.loss_cls)),
-        loss_vis=float(loss.get("vis", default.loss_vis)),
-        loss_ground=float(loss.get("ground", default.loss_ground)),
+        backbone=train["backbone"], input_size=input_size, size_divisible=int(train["size_divisible"]),
+        norm=train["norm"], trainable_layers=int(train["trainable_layers"]), fpn_channels=int(train["fpn_channels"]),
+        smooth_l1_beta=float(train["smooth_l1_beta"]), anchor_sizes=sizes,
+        anchor_ratios=tuple(anchors["ratios"]), anchor_scales=tuple(anchors["scales"]),
+        vocab_size=vocab_size, max_tokens=int(lang["max_tokens"]), d_model=int(lang["d_model"]),
+        heads=int(lang["heads"]), layers=int(lang["layers"]), ff_dim=int(lang["ff_dim"]),
+        dropout=float(lang["dropout"]),
+        visual_nodes=int(vm["visual_nodes"]), semantic_nodes=int(vm["semantic_nodes"]),
+        hidden=tuple(vm["hidden"]), fusion=vm["fusion"], pooled_size=tuple(vm["pooled_size"]),
+        camera=bool(vm["camera"]), teacher_forcing=float(vm["teacher_forcing"]),
+        feature_dim=int(vm["feature_dim"]), replay=int(vm["replay"]), replay_batch=int(vm["replay_batch"]),
+        image_size=(int(image_size[0]), int(image_size[1])),
+        square_size=float(board["square_size"]), block_size=float(board["block_size"]), levels=int(board["levels"]),
+        loss_reg=float(loss["reg"]), loss_cls=float(loss["cls"]), loss_vis=float(loss["vis"]),
+        loss_ground=float(loss["ground"]),
     )
 
 

@@ -338,10 +338,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         calib = board = None
         if a.calibration:
             from pipeline.board import Board
-            from pipeline.common import load_params
+            from pipeline.params import backgrounds as backgrounds_params, load_params
 
             calib = read_calibration(a.calibration)
-            board = Board.from_params(load_params(a.params)["backgrounds"]["board"])
+            board = Board.from_params(load_params(backgrounds_params.SECTION, path=a.params)["backgrounds"]["board"])
         pred = predict(model, image, a.text, a.score, calib, board, a.device)
     except (InputError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -49,11 +49,9 @@ BELOW_BOARD = 0.0005      # m: points this far below the board plane are hidden 
 # Parameters
 # --------------------------------------------------------------------------------------------
 
-def _pair(p: Mapping[str, Any], key: str, where: str) -> tuple[float, float]:
-    v = p[key]
-    if not (isinstance(v, (list, tuple)) and len(v) == 2 and float(v[0]) <= float(v[1])):
-        raise ValueError(f"params.yaml: {where}.{key}: expected [low, high] with low <= high, got {v!r}")
-    return float(v[0]), float(v[1])
+def _pair(p: Mapping[str, Any], key: str) -> tuple[float, float]:
+    """A [low, high] range of params (ordered: pipeline.params.render) as a tuple."""
+    return float(p[key][0]), float(p[key][1])
 
 
 @dataclass(frozen=True)
@@ -61,13 +59,13 @@ class LightRanges:
     """Per-sample variation of the directional light and of the photo (params `render.light`,
     `render.background`); intensities are multiplied by the photo's exposure factor."""
 
-    elevation_deg: tuple[float, float] = (35.0, 80.0)   # light above the board plane
-    azimuth_deg: tuple[float, float] = (0.0, 360.0)     # about the board's z axis
-    intensity: tuple[float, float] = (1.6, 3.2)
-    ambient: tuple[float, float] = (0.25, 0.45)
-    tint: float = 0.08                                  # +- per-channel light colour factor
-    contrast: tuple[float, float] = (0.8, 1.2)          # photo contrast factor about its mean
-    lightness: tuple[float, float] = (-20.0, 20.0)      # photo brightness offset, 8-bit levels
+    elevation_deg: tuple[float, float]  # light above the board plane
+    azimuth_deg: tuple[float, float]  # about the board's z axis
+    intensity: tuple[float, float]
+    ambient: tuple[float, float]
+    tint: float  # +- per-channel light colour factor
+    contrast: tuple[float, float]  # photo contrast factor about its mean
+    lightness: tuple[float, float]  # photo brightness offset, 8-bit levels
 
 
 @dataclass(frozen=True)
@@ -75,35 +73,31 @@ class RenderConfig:
     """Everything `render` reads from params (section `render`) plus the board."""
 
     board: Board
-    noise: NoiseRanges = NoiseRanges()
-    light: LightRanges = LightRanges()
-    jpeg_quality: int = 95
-    roughness: float = 0.65
-    grain: float = 0.10          # std of the grain texture (fraction of full brightness)
-    shadow: tuple[float, float] = (0.25, 0.45)  # darkening of the photo in a block's cast shadow
-    shadow_blur_px: float = 2.5  # softness of the shadow edge, output pixels
-    workers: int = 0
+    noise: NoiseRanges
+    light: LightRanges
+    jpeg_quality: int
+    roughness: float
+    grain: float  # std of the grain texture (fraction of full brightness)
+    shadow: tuple[float, float]  # darkening of the photo in a block's cast shadow
+    shadow_blur_px: float  # softness of the shadow edge, output pixels
+    workers: int
     output_size: tuple[int, int] = OUTPUT_SIZE
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "RenderConfig":
         """From the whole params dict: `render` section and `backgrounds.board`."""
-        r = params["render"]
-        known = {"workers", "jpeg_quality", "noise", "light", "background", "material", "shadow"}
-        unknown = set(r) - known
-        if unknown:
-            raise ValueError(f"params.yaml: render: unknown keys {sorted(unknown)}")
-        lp, bp = r.get("light", {}), r.get("background", {})
+        r = params["render"]  # checked by pipeline.params.render: every key present
+        lp, bp = r["light"], r["background"]
         light = LightRanges(
-            elevation_deg=_pair(lp, "elevation_deg", "render.light"),
-            azimuth_deg=_pair(lp, "azimuth_deg", "render.light"),
-            intensity=_pair(lp, "intensity", "render.light"),
-            ambient=_pair(lp, "ambient", "render.light"),
+            elevation_deg=_pair(lp, "elevation_deg"),
+            azimuth_deg=_pair(lp, "azimuth_deg"),
+            intensity=_pair(lp, "intensity"),
+            ambient=_pair(lp, "ambient"),
             tint=float(lp["tint"]),
-            contrast=_pair(bp, "contrast", "render.background"),
-            lightness=_pair(bp, "lightness", "render.background"),
+            contrast=_pair(bp, "contrast"),
+            lightness=_pair(bp, "lightness"),
         )
-        mp, sp = r.get("material", {}), r.get("shadow", {})
+        mp, sp = r["material"], r["shadow"]
         cfg = cls(
             board=Board.from_params(params["backgrounds"]["board"]),
             noise=NoiseRanges.from_params(r["noise"]),
@@ -111,12 +105,10 @@ class RenderConfig:
             jpeg_quality=int(r["jpeg_quality"]),
             roughness=float(mp["roughness"]),
             grain=float(mp["grain"]),
-            shadow=_pair(sp, "strength", "render.shadow"),
+            shadow=_pair(sp, "strength"),
             shadow_blur_px=float(sp["blur_px"]),
             workers=int(r["workers"]),
         )
-        if not 1 <= cfg.jpeg_quality <= 100:
-            raise ValueError(f"params.yaml: render.jpeg_quality: {cfg.jpeg_quality} not in 1..100")
         return cfg
 
 

@@ -27,7 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.board import Board
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_bytes, write_json
+from pipeline.common import stage_main, InputError, Stopwatch, get_logger, write_bytes, write_json
+from pipeline.params import backgrounds as backgrounds_params, load_params
 
 OUT = Path("data/backgrounds")
 PHOTO_SIZE = (1920, 1080)
@@ -118,13 +119,13 @@ def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
     cam = sc.CameraModel.from_params(bg["camera"])
     if tuple(cam.size) != PHOTO_SIZE:
         raise InputError("params.yaml", "backgrounds.camera.size", f"must be {list(PHOTO_SIZE)}")
-    sensor = sc.Sensor.from_params(bg.get("sensor", {}))
+    sensor = sc.Sensor.from_params(bg["sensor"])
     ids, val, distract = list(bg["ids"]), set(bg["val"]), set(bg["distractors"])
     for key, group in (("val", val), ("distractors", distract)):
         unknown = sorted(group - set(ids))
         if unknown:
             raise InputError("params.yaml", f"backgrounds.{key}", f"ids not in backgrounds.ids: {unknown}")
-    renderer = sc.PhotoRenderer(cam, int(bg.get("supersample", 1)))
+    renderer = sc.PhotoRenderer(cam, int(bg["supersample"]))
     log.info("camera fx=%.1f fy=%.1f cx=%.1f cy=%.1f dist=%s; pinhole render %s",
              cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], cam.dist.tolist(), renderer.render_size)
     kinds = {}
@@ -153,9 +154,9 @@ def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> None:
     argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
     clock = Stopwatch()
-    params = load_params()
+    params = load_params(backgrounds_params.SECTION)
     bg = params["backgrounds"]
-    source = str(bg.get("source", "synthetic"))
+    source = str(bg["source"])
     log.info("read params.yaml: backgrounds.source=%s, %d ids", source, len(bg["ids"]))
     if OUT.exists():  # our own output: stale photos, views or truth must not survive a rerun
         log.info("removing the previous %s/", OUT)
@@ -170,4 +171,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("backgrounds", main)

@@ -22,23 +22,21 @@ BOARD_AXES_IN_TORSO = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.
 class Board:
     """Checkerboard sheet, block grid and the board's placement in front of the robot."""
 
-    squares: int = 8            # squares per side; the block grid is squares x squares cells
-    square_size: float = 0.03   # metres
-    margin: float = 0.02        # white border of the sheet around the squares, metres
-    block_size: float = 0.026   # cube edge (also pyramid base and height), metres
-    levels: int = 8             # stack levels of the grid
-    origin_in_torso: tuple[float, float, float] = (0.40, -0.04, 0.52)  # board origin, torso frame
+    squares: int  # squares per side; the block grid is squares x squares cells
+    square_size: float  # metres
+    margin: float  # white border of the sheet around the squares, metres
+    block_size: float  # cube edge (also pyramid base and height), metres
+    levels: int  # stack levels of the grid
+    origin_in_torso: tuple[float, float, float]  # board origin, torso frame
 
     @classmethod
     def from_params(cls, board: Mapping[str, Any]) -> "Board":
-        """Build from the `backgrounds.board` section of params.yaml."""
-        known = {k: board[k] for k in cls.__dataclass_fields__ if k in board}
-        unknown = set(board) - set(known)
-        if unknown:
-            raise ValueError(f"params.yaml: backgrounds.board: unknown keys {sorted(unknown)}")
-        if "origin_in_torso" in known:
-            known["origin_in_torso"] = tuple(float(v) for v in known["origin_in_torso"])
-        return cls(**known)
+        """Build from the `backgrounds.board` section of params.yaml (checked by
+        pipeline.params.backgrounds; every key is required: params.yaml is the one source)."""
+        return cls(squares=int(board["squares"]), square_size=float(board["square_size"]),
+                   margin=float(board["margin"]), block_size=float(board["block_size"]),
+                   levels=int(board["levels"]),
+                   origin_in_torso=tuple(float(v) for v in board["origin_in_torso"]))  # type: ignore[arg-type]
 
     @property
     def pattern_size(self) -> tuple[int, int]:

@@ -30,8 +30,9 @@ from tqdm import tqdm
 
 from pipeline import calibration as cal
 from pipeline.board import Board
-from pipeline.common import (InputError, Stopwatch, get_logger, load_params, remove_stale_temps, write_bytes,
-                             write_json)
+from pipeline.common import (stage_main, InputError, Stopwatch, get_logger, remove_stale_temps, write_bytes, write_json)
+from pipeline.params.reader import ParamsError
+from pipeline.params import backgrounds as backgrounds_params, calibrate as calibrate_params, load_params
 
 BACKGROUNDS = Path("data/backgrounds")
 OUT = Path("data/calibration")
@@ -61,18 +62,16 @@ def read_image(path: Path) -> np.ndarray:
 
 def shared_intrinsics(cfg: dict[str, Any], board: Board, image_size: tuple[int, int]) -> cal.Intrinsics:
     """The camera's K and dist as `calibrate.intrinsics` says (module docstring)."""
-    mode = cfg.get("intrinsics", "views")
+    mode = cfg["intrinsics"]
     if mode == "known":
-        known = cfg.get("known") or {}
-        try:
-            K = np.asarray(known["K"], float).reshape(3, 3)
-            dist = np.asarray(known["dist"], float).ravel()
-        except (KeyError, ValueError) as e:
-            raise InputError("params.yaml", "calibrate.known", f"need K (3x3) and dist (k1 k2 p1 p2 k3): {e}") from e
+        known = cfg["known"]
+        if known is None:
+            raise ParamsError("calibrate.known", "null: expected {K: 3 x 3, dist: [k1, k2, p1, p2, k3]} "
+                              "with calibrate.intrinsics: known")
+        K = np.asarray(known["K"], float).reshape(3, 3)
+        dist = np.asarray(known["dist"], float).ravel()
         log.info("intrinsics: known, from params.yaml calibrate.known")
         return cal.Intrinsics(K, dist, float("nan"), [], {}, [])
-    if mode != "views":
-        raise InputError("params.yaml", "calibrate.intrinsics", f"{mode!r} is not 'views' or 'known'")
     listing = BACKGROUNDS / "views" / "views.json"
     if not listing.is_file():
         raise InputError(listing, "views list", "missing (run the backgrounds stage first)")
@@ -83,7 +82,7 @@ def shared_intrinsics(cfg: dict[str, Any], board: Board, image_size: tuple[int, 
             raise InputError(listing.parent / name, "image size",
                              f"{img.shape[1]} x {img.shape[0]} differs from the photos' {image_size}")
     try:
-        intr = cal.calibrate_intrinsics(views, board, int(cfg.get("min_views", 3)))
+        intr = cal.calibrate_intrinsics(views, board, int(cfg["min_views"]))
     except ValueError as e:
         raise InputError(listing, "calibration views", str(e)) from e
     log.info("intrinsics: calibrateCamera over %d views of %s: rms %.3f px, fx %.2f fy %.2f cx %.2f cy %.2f",
@@ -97,24 +96,24 @@ def calibrate_one(bg_id: str, intr: cal.Intrinsics, board: Board, cfg: dict[str,
     """Calibrate data/backgrounds/<id>.png and write data/calibration/<id>.json and .png."""
     img = read_image(BACKGROUNDS / f"{bg_id}.png")
     path = photo_label(bg_id)  # errors name the user's photo (inputs/photos/...) when there is one
-    pnp = cfg.get("pnp", {})
+    pnp = cfg["pnp"]
     try:
         record, und, orient = cal.calibrate_photo(
-            img, intr.K, intr.dist, board, threshold_px=float(pnp.get("reproj_threshold_px", 2.0)),
-            confidence=float(pnp.get("confidence", 0.999)), iterations=int(pnp.get("iterations", 500)))
+            img, intr.K, intr.dist, board, threshold_px=float(pnp["reproj_threshold_px"]),
+            confidence=float(pnp["confidence"]), iterations=int(pnp["iterations"]))
     except cal.BoardNotFound as e:
         raise InputError(path, f"checkerboard {board.pattern_size[0]}x{board.pattern_size[1]} inner corners",
                          f"not found; tried: {'; '.join(e.tried)}") from e
     except ValueError as e:
         raise InputError(path, "board pose", str(e)) from e
-    max_rmse = float(cfg.get("max_rmse_px", 1.0))
+    max_rmse = float(cfg["max_rmse_px"])
     if record["reproj_rmse_px"] > max_rmse:
         raise InputError(path, "board pose", f"reprojection RMSE {record['reproj_rmse_px']:.3f} px exceeds "
                          f"calibrate.max_rmse_px = {max_rmse}")
     if orient.ambiguous:
         log.warning("%s: camera nearly above the board centre line; the 180-degree orientation is uncertain", bg_id)
     record.update({
-        "intrinsics_source": cfg.get("intrinsics", "views"),
+        "intrinsics_source": cfg["intrinsics"],
         "intrinsics_rms_px": intr.rms_px, "views_used": intr.views_used, "views_skipped": intr.views_skipped,
         "orientation_rejected": orient.rejected, "undistorted_image": f"{bg_id}.png",
     })
@@ -146,8 +145,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--contact-sheet", type=Path, help="only draw this contact sheet from data/calibration")
     args = ap.parse_args(argv)
     clock = Stopwatch()
-    params = load_params()
-    bg, cfg = params["backgrounds"], params.get("calibrate", {}) or {}
+    params = load_params(backgrounds_params.SECTION, calibrate_params.SECTION)
+    bg, cfg = params["backgrounds"], params["calibrate"]
     board = Board.from_params(bg["board"])
     # Explicit ids (one per DVC foreach instance) are not checked against backgrounds.ids, so
     # that the instances need not depend on that param; a missing photo is an error anyway.
@@ -155,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.contact_sheet:
         write_contact_sheet(args.contact_sheet, ids, set(bg["val"]), board)
         return
-    log.info("read params.yaml: %d ids, intrinsics=%s", len(ids), cfg.get("intrinsics", "views"))
+    log.info("read params.yaml: %d ids, intrinsics=%s", len(ids), cfg["intrinsics"])
     for stale in remove_stale_temps(OUT, [f"{i}{ext}" for i in ids for ext in (".json", ".png")], legacy=True):
         log.info("removed %s, left by an interrupted run", stale)
     first = read_image(BACKGROUNDS / f"{ids[0]}.png")
@@ -166,4 +165,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("calibrate", main)

@@ -1,4 +1,4 @@
-"""Helpers every stage uses: params, seeded randomness, atomic writes, logging, input errors."""
+"""Helpers every stage uses: seeded randomness, atomic writes, logging, input errors."""
 from __future__ import annotations
 
 import contextlib
@@ -7,13 +7,13 @@ import json
 import logging
 import os
 import re
+import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
-import yaml
 
 PARAMS_FILE = Path("params.yaml")
 
@@ -51,13 +51,15 @@ class InputError(ValueError):
                          f"{shorten(self.reason, self.REASON_LIMIT)}")
 
 
-def load_params(path: str | os.PathLike = PARAMS_FILE) -> dict[str, Any]:
-    """The whole params.yaml as a dict."""
-    with open(path) as f:
-        params = yaml.safe_load(f)
-    if not isinstance(params, dict):
-        raise InputError(path, "top level", "params file is not a mapping")
-    return params
+def stage_main(stage: str, main: Callable[[], int | None]) -> None:
+    """Run a stage's `main` and exit with its status: bad input (an InputError, bad params
+    included) ends it with its one line in the stage's log and status 1, without a traceback."""
+    try:
+        status = main()
+    except InputError as e:
+        get_logger(stage).error("%s", e)
+        raise SystemExit(1) from None
+    raise SystemExit(status or 0)
 
 
 def rng_for(seed: int, *keys: object) -> np.random.Generator:
@@ -114,7 +116,7 @@ def _pid_alive(pid: int) -> bool:
 
 def remove_stale_temps(folder: str | os.PathLike, names: Iterable[str] | None = None,
                        legacy: bool = False) -> list[Path]:
-    """Delete the temporary files of atomic writes in `folder` whose writer no longer runs; only
+    """Delete the temporary files (and folders) of atomic writes in `folder` whose writer no longer runs; only
     those for the target file names in `names` when given; with `legacy`, also those of the
     older format without a process id (beside the target, by any writer: call it only on a
     stage's own output folder). Returns what was deleted."""
@@ -132,9 +134,10 @@ def remove_stale_temps(folder: str | os.PathLike, names: Iterable[str] | None = 
         if "pid" in m.re.groupindex and _pid_alive(int(m["pid"])):
             continue
         try:
-            if entry.is_dir(follow_symlinks=False):
-                continue
-            os.unlink(entry.path)
+            if entry.is_dir(follow_symlinks=False):  # a temporary folder (the shards stage's)
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
             removed.append(Path(entry.path))
         except OSError:
             pass

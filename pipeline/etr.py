@@ -10,10 +10,11 @@ from typing import Any
 
 import pandas as pd
 
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_parquet, write_text
+from pipeline.common import stage_main, InputError, Stopwatch, get_logger, write_parquet, write_text
 from pipeline.etr_format import Treebank, discard_summary, moved_block, moved_to, read_treebank
 from pipeline.etr_generator import GeneratorParams, generate, write_treebank
 from pipeline.samples import build_samples
+from pipeline.params import etr as etr_params, backgrounds as backgrounds_params, load_params
 
 OUT = Path("data/etr")
 log = get_logger("etr")
@@ -56,7 +57,7 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
         log.info("generated an ETR treebank: %d layouts, %d scenes, %d commands, %d annotated -> %s",
                  len(layouts), len(scenes), len(commands), len(comments), source)
     tb = read_treebank(source, discard_commented=bool(etr["discard_commented"]),
-                       max_words=int(etr.get("max_words") or 0) or None)
+                       max_words=int(etr["max_words"]) or None)
     tables = treebank_tables(tb)
     if tables["commands"].empty:
         write_text(out / "discarded.csv", tables["discarded"].to_csv(index=False))
@@ -65,7 +66,7 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
     log.info("%s", discard_summary(tb))
     bg = params["backgrounds"]
     tables["samples"] = build_samples(tables["commands"], list(bg["ids"]), list(bg["val"]),
-                                      int(params["seed"]), int(params.get("subset", 0)))
+                                      int(params["seed"]), int(params["subset"]))
     for name in ("layouts", "scenes", "commands", "samples"):
         write_parquet(out / f"{name}.parquet", tables[name])
     write_text(out / "discarded.csv", tables["discarded"].to_csv(index=False))
@@ -74,12 +75,8 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
 
 def main() -> None:
     clock = Stopwatch()
-    params = load_params()
-    try:
-        tables = run(params)
-    except InputError as e:  # bad input: the message names file, item and reason; no traceback
-        log.error("%s", e)
-        raise SystemExit(1) from None
+    params = load_params(etr_params.SECTION, backgrounds_params.SECTION)
+    tables = run(params)
     d = tables["discarded"]
     log.info("read %s: kept %d layouts (%d start a scene), %d scenes, %d commands; discarded %d layouts, "
              "%d scenes, %d commands (reasons in %s)", params["etr"]["source"],
@@ -93,4 +90,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("etr", main)

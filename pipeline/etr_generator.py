@@ -5,6 +5,12 @@ Layouts come in chains: each layout differs from the next by one moved block, an
 two scenes (the move and its reverse), so 125 chains of 5 layouts make the paper's 625 layouts and
 1000 scenes. Blocks favour the centre and the corners of the board and stack with decreasing
 probability; the class mix follows the paper's class table; prisms only ever sit on top.
+
+Beside the chains, the treebank takes the structures a real one may have and the reader must
+handle: `dead_end_scenes` scenes from a chain layout to a new layout that starts no scene (an
+after-layout only; its before-layout shares it with the chain's scenes), and `unused_layouts`
+layouts that appear in no scene (the reader discards them). Neither adds a sample layout, so
+`layouts` stays the number of layouts that start a scene.
 """
 from __future__ import annotations
 
@@ -14,41 +20,42 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline.blocks import COLOURS
 from pipeline.common import rng_for, write_bytes
 from pipeline.etr_format import BOARD_CELLS, Block, Command, Layout, Scene, moved_block, treebank_xml
 from pipeline.etr_language import command, corrupt
+from pipeline.params.reader import ParamsError
 
 COMMENTS = ("Ambiguous reference", "Does not match the scene")
 
 
 @dataclass(frozen=True)
 class GeneratorParams:
-    layouts: int = 625
-    chain_length: int = 5
-    blocks_min: int = 2
-    blocks_max: int = 12
-    blocks_mean: float = 4.2
-    max_height: int = 8
-    stack_probability: float = 0.45
-    stack_height_decay: float = 0.7
-    commands_min: int = 3
-    commands_max: int = 5
-    commented_fraction: float = 0.03
-    fully_commented_scenes: int = 8
-    density_centre: float = 3.0
-    density_corners: float = 2.5
-    density_width: float = 1.6
-    class_weights: tuple[tuple[str, str, float], ...] = ()  # (shape, colour, weight)
+    layouts: int
+    chain_length: int
+    blocks_min: int
+    blocks_max: int
+    blocks_mean: float
+    max_height: int
+    stack_probability: float
+    stack_height_decay: float
+    commands_min: int
+    commands_max: int
+    commented_fraction: float
+    fully_commented_scenes: int
+    density_centre: float
+    density_corners: float
+    density_width: float
+    class_weights: tuple[tuple[str, str, float], ...]  # (shape, colour, weight)
+    dead_end_scenes: int  # scenes whose after-layout starts no scene
+    unused_layouts: int  # layouts in no scene
 
     @classmethod
     def from_params(cls, g: Mapping[str, Any]) -> "GeneratorParams":
         bpl, dens = g["blocks_per_layout"], g["density"]
+        """From `etr.generator` (checked by pipeline.params.etr; every key required)."""
         weights = []
         for name, w in g["class_weights"].items():
             shape, colour = name.split("_", 1)
-            if shape not in ("cube", "prism") or colour not in COLOURS:
-                raise ValueError(f"params.yaml: etr.generator.class_weights: bad class {name!r}")
             weights.append((shape, colour, float(w)))
         return cls(
             layouts=int(g["layouts"]), chain_length=int(g["chain_length"]),
@@ -59,7 +66,8 @@ class GeneratorParams:
             commented_fraction=float(g["commented_fraction"]),
             fully_commented_scenes=int(g["fully_commented_scenes"]),
             density_centre=float(dens["centre"]), density_corners=float(dens["corners"]),
-            density_width=float(dens["width"]), class_weights=tuple(weights))
+            density_width=float(dens["width"]), class_weights=tuple(weights),
+            dead_end_scenes=int(g["dead_end_scenes"]), unused_layouts=int(g["unused_layouts"]))
 
 
 def cell_weights(p: GeneratorParams) -> np.ndarray:
@@ -194,8 +202,49 @@ def generate(p: GeneratorParams, seed: int) -> tuple[list[Layout], list[Scene], 
                         raise RuntimeError(f"scene {sid}: target cannot be described")
                     commands.append(Command(len(commands) + 1, sid, text))
 
+    _add_dead_ends(p, builder, seed, layouts, scenes, commands, seen)
+    for _ in range(p.unused_layouts):
+        blocks = builder.layout()
+        while not blocks or tuple(blocks) in seen:
+            blocks = builder.layout()
+        seen.add(tuple(blocks))
+        layouts.append(Layout(len(layouts) + 1, tuple(blocks)))
     comments = _annotate(p, layouts, scenes, commands, rng)
     return layouts, scenes, commands, comments
+
+
+def _add_dead_ends(p: GeneratorParams, builder: "_Builder", seed: int, layouts: list[Layout],
+                   scenes: list[Scene], commands: list[Command], seen: set[tuple]) -> None:
+    """`p.dead_end_scenes` scenes, each from a distinct chain layout to a new layout (one block
+    moved) that starts no scene, with their commands; appended to the lists."""
+    rng, starts = builder.rng, [lay for lay in layouts]
+    order = rng.permutation(len(starts))
+    made = 0
+    for k in order:
+        if made == p.dead_end_scenes:
+            break
+        before = list(starts[int(k)].blocks)
+        for attempt in range(20):
+            step = builder.move(before)
+            if step is None or tuple(step[0]) in seen:
+                continue
+            if command(before, step[0], step[1], rng_for(seed, "probe-dead-end", int(k), attempt)) is None:
+                continue
+            seen.add(tuple(step[0]))
+            after = Layout(len(layouts) + 1, tuple(step[0]))
+            layouts.append(after)
+            sid = len(scenes) + 1
+            scenes.append(Scene(sid, starts[int(k)].id, after.id))
+            for _ in range(int(rng.integers(p.commands_min, p.commands_max + 1))):
+                text = command(before, step[0], step[1], rng)
+                if text is None:
+                    raise RuntimeError(f"scene {sid}: target cannot be described")
+                commands.append(Command(len(commands) + 1, sid, text))
+            made += 1
+            break
+    if made < p.dead_end_scenes:
+        raise ParamsError("etr.generator.dead_end_scenes", f"made only {made} of {p.dead_end_scenes}: at "
+                          f"most one per layout that starts a scene ({len(starts)}), each with a describable move")
 
 
 def _annotate(p: GeneratorParams, layouts: list[Layout], scenes: list[Scene],

@@ -29,7 +29,9 @@ from tqdm import tqdm
 
 from model import metrics as M
 from pipeline.board import Board
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, rng_for, write_json
+from pipeline.common import stage_main, InputError, quote, Stopwatch, get_logger, rng_for, write_json
+from pipeline.params.reader import ParamsError
+from pipeline.params import backgrounds as backgrounds_params, evaluate as evaluate_params, ik as ik_params, load_params
 
 STAGE = "evaluate"
 META_COLUMNS = ("sample_id", "layout_id", "background_id", "variant", "sentence", "classes", "block_ids",
@@ -40,39 +42,24 @@ META_COLUMNS = ("sample_id", "layout_id", "background_id", "variant", "sentence"
 class EvalParams:
     """params.yaml `evaluate`."""
 
-    batch_size: int = 4
-    workers: int = 0
-    device: str = "auto"
-    iou_threshold: float = 0.5
-    score_threshold: float = 0.05
-    max_detections: int = 100
-    reach_radius: float = 0.5      # success radius, in block edges
-    examples: int = 8
-    example_score: float = 0.3
-    max_samples: int = 0           # validation samples evaluated: the first N of the val split (a seeded order); 0 = all
-    train_samples: int = 0         # training samples evaluated beside them (fitting vs generalising); 0 = none
+    batch_size: int
+    workers: int
+    device: str
+    iou_threshold: float
+    score_threshold: float
+    max_detections: int
+    reach_radius: float  # success radius, in block edges
+    examples: int
+    example_score: float
+    max_samples: int  # validation samples evaluated: the first N of the val split (a seeded order); 0 = all
+    train_samples: int  # training samples evaluated beside them (fitting vs generalising); 0 = none
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "EvalParams":
-        sec = params.get("evaluate")
-        if not isinstance(sec, Mapping):
-            raise InputError("params.yaml", "evaluate", "missing section")
-        unknown = set(sec) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise InputError("params.yaml", "evaluate", f"unknown keys {sorted(unknown)}")
-        d = cls()
-        try:
-            p = cls(**{k: type(getattr(d, k))(sec.get(k, getattr(d, k))) for k in cls.__dataclass_fields__})
-        except (TypeError, ValueError) as e:
-            raise InputError("params.yaml", "evaluate", str(e)) from e
-        if p.max_samples < 0 or p.train_samples < 0:
-            raise InputError("params.yaml", "evaluate", "max_samples and train_samples must be >= 0")
-        if p.batch_size < 1 or p.workers < 0 or p.max_detections < 1 or p.examples < 0:
-            raise InputError("params.yaml", "evaluate", "batch_size, max_detections >= 1; workers, examples >= 0")
-        if not 0 < p.iou_threshold < 1 or not 0 <= p.score_threshold < 1 or p.reach_radius <= 0:
-            raise InputError("params.yaml", "evaluate", "iou_threshold in (0, 1), score_threshold in [0, 1), reach_radius > 0")
+        """From `evaluate` (checked by pipeline.params.evaluate; every key required)."""
+        p = cls(**{k: params["evaluate"][k] for k in cls.__dataclass_fields__})
         if p.device not in ("auto", "cpu") and not p.device.startswith("cuda"):
-            raise InputError("params.yaml", "evaluate.device", f"{p.device!r}: expected auto, cpu or cuda[:N]")
+            raise ParamsError("evaluate.device", f"{quote(p.device)}: expected auto, cpu or cuda[:N]")
         return p
 
 
@@ -442,7 +429,7 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
     ep = EvalParams.from_params(params)
     seed = int(params["seed"])
     board = Board.from_params(params["backgrounds"]["board"])
-    target_mode = str((params.get("ik") or {}).get("target", "grid"))
+    target_mode = str(params["ik"]["target"])
     log.info("read params.yaml: evaluate %s, seed %d, backgrounds.board, ik.target %s", ep, seed, target_mode)
     device = pick_device(ep.device)
     model = load(models_dir, device)
@@ -575,8 +562,8 @@ def json_safe(obj: Any) -> Any:
 
 
 def main() -> None:
-    run(load_params())
+    run(load_params(backgrounds_params.SECTION, ik_params.SECTION, evaluate_params.SECTION))
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("evaluate", main)

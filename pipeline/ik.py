@@ -27,8 +27,10 @@ from tqdm import tqdm
 
 from pipeline import robot as rb
 from pipeline.board import Board
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_json, write_parquet
+from pipeline.common import stage_main, InputError, Stopwatch, get_logger, write_json, write_parquet
 from pipeline.noise import NoiseRanges, block_noise
+from pipeline.params.reader import ParamsError
+from pipeline.params import backgrounds as backgrounds_params, render as render_params, ik as ik_params, load_params
 
 STEPS = ("A", "B", "C", "D")
 OUT_DIR = Path("data/ik")
@@ -42,32 +44,26 @@ CHUNK = 64  # targets per task handed to a worker process
 class IKParams:
     """params.yaml `ik` (the solver settings live in pipeline.robot.IKSettings)."""
 
-    target: str = "grid"
-    rest: tuple[float, ...] = (0.0,) * 6
-    prepare_in_board: tuple[float, float, float] = (0.14, 0.12, 0.20)
-    hover_b: float = 0.08
-    hover_c: float = 0.03
-    reach_tol: float = 1e-3
-    workers: int = 2
+    target: str
+    rest: tuple[float, ...]
+    prepare_in_board: tuple[float, float, float]
+    hover_b: float
+    hover_c: float
+    reach_tol: float
+    workers: int
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "IKParams":
-        p = dict(params.get("ik") or {})
-        known = {"target", "rest", "prepare_in_board", "hover", "reach_tol", "workers", "solver"}
-        unknown = set(p) - known
-        if unknown:
-            raise InputError("params.yaml", "ik", f"unknown keys {sorted(unknown)}")
-        target = str(p.get("target", "grid"))
-        if target not in ("grid", "actual"):
-            raise InputError("params.yaml", "ik.target", f"{target!r} is neither 'grid' nor 'actual'")
-        rest = tuple(float(v) for v in p.get("rest", cls.rest))
-        if len(rest) != 6 or np.any(np.array(rest) < rb.LOWER) or np.any(np.array(rest) > rb.UPPER):
-            raise InputError("params.yaml", "ik.rest", "needs 6 angles within the joint limits")
-        hover = dict(p.get("hover") or {})
-        return cls(target=target, rest=rest,
-                   prepare_in_board=tuple(float(v) for v in p.get("prepare_in_board", cls.prepare_in_board)),
-                   hover_b=float(hover.get("B", cls.hover_b)), hover_c=float(hover.get("C", cls.hover_c)),
-                   reach_tol=float(p.get("reach_tol", cls.reach_tol)), workers=int(p.get("workers", cls.workers)))
+        """From `ik` (checked by pipeline.params.ik); the rest pose must lie within the limits."""
+        p = params["ik"]
+        rest = tuple(float(v) for v in p["rest"])
+        if np.any(np.array(rest) < rb.LOWER) or np.any(np.array(rest) > rb.UPPER):
+            raise ParamsError("ik.rest", f"{list(rest)}: expected 6 angles within the joint limits "
+                              f"{np.round(rb.LOWER, 3).tolist()} .. {np.round(rb.UPPER, 3).tolist()} rad")
+        return cls(target=str(p["target"]), rest=rest,
+                   prepare_in_board=tuple(float(v) for v in p["prepare_in_board"]),  # type: ignore[arg-type]
+                   hover_b=float(p["hover"]["B"]), hover_c=float(p["hover"]["C"]),
+                   reach_tol=float(p["reach_tol"]), workers=int(p["workers"]))
 
 
 # ---- the grasp sequence ---------------------------------------------------------------------
@@ -302,7 +298,7 @@ def plot_report(robot: rb.Robot, grid: pd.DataFrame, path: Path = REPORT) -> Non
 def main() -> None:
     log = get_logger("ik")
     clock = Stopwatch()
-    params = load_params()
+    params = load_params(backgrounds_params.SECTION, render_params.SECTION, ik_params.SECTION)
     p = IKParams.from_params(params)
     robot = rb.Robot.from_params(params)
     log.info("read params.yaml: ik (target %s), backgrounds.board (origin_in_torso %s)",
@@ -320,7 +316,7 @@ def main() -> None:
     if p.target == "actual":
         samples, layouts = _read(SAMPLES), _read(LAYOUTS)
         log.info("read %s (%d samples), %s (%d blocks)", SAMPLES, len(samples), LAYOUTS, len(layouts))
-        ranges = NoiseRanges.from_params((params.get("render") or {}).get("noise") or {})
+        ranges = NoiseRanges.from_params(params["render"]["noise"])
         targets = actual_targets(samples, layouts, robot.board, int(params["seed"]), ranges)
         actual = solve_actual(robot, p, targets, grid)
         write_parquet(actual_path, actual)
@@ -353,4 +349,4 @@ def _read(path: Path) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("ik", main)

@@ -24,7 +24,8 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, write_json, write_text
+from pipeline.common import InputError, Stopwatch, get_logger, write_json, write_text
+from pipeline.params.all_sections import load_all_params
 
 TOOL = "learning"
 OUT = Path("reports/learning")
@@ -254,12 +255,12 @@ def main(argv: list[str] | None = None) -> int:
             for k, (what, ov) in RECIPES.items():
                 print(f"{k}: {what}\n    {json.dumps(ov)}")
         elif a.cmd == "run":
-            base = load_params()
+            base = load_all_params()
             for name in a.recipes:
                 log.info("wrote %s", run_recipe(name, base))
             log.info("wrote %s", write_report())
         elif a.cmd == "record":
-            log.info("wrote %s", record(a.name, a.what, {}, load_params(), Path("models"), Path("metrics/train"),
+            log.info("wrote %s", record(a.name, a.what, {}, load_all_params(), Path("models"), Path("metrics/train"),
                                         Path("reports"), a.train_seconds, None))
             log.info("wrote %s", write_report())
         else:

@@ -15,14 +15,15 @@ from pipeline.common import rng_for
 
 @dataclass(frozen=True)
 class NoiseRanges:
-    scale: float = 0.10          # +- fraction per dimension
-    rot_xy_deg: float = 6.0      # +- about the block's x and y axes (through its centroid)
-    rot_z_deg: float = 10.0      # +- about z
-    displacement: float = 0.01   # +- metres along each board axis
+    scale: float  # +- fraction per dimension
+    rot_xy_deg: float  # +- about the block's x and y axes (through its centroid)
+    rot_z_deg: float  # +- about z
+    displacement: float  # +- metres along each board axis
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> "NoiseRanges":
-        return cls(**{k: float(p[k]) for k in cls.__dataclass_fields__ if k in p})
+        """From `render.noise` (every key required)."""
+        return cls(**{k: float(p[k]) for k in cls.__dataclass_fields__})
 
 
 @dataclass(frozen=True)

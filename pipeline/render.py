@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -24,7 +23,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import ar_render
-from pipeline.common import InputError, Stopwatch, atomic_path, get_logger, load_params, remove_stale_temps
+from pipeline.common import stage_main, InputError, Stopwatch, atomic_path, get_logger, remove_stale_temps
+from pipeline.params import backgrounds as backgrounds_params, render as render_params, load_params
 
 SAMPLES = Path("data/etr/samples.parquet")
 LAYOUTS = Path("data/etr/layouts.parquet")
@@ -115,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="only write reports/renders.png (clean and noisy samples of the backgrounds)")
     args = ap.parse_args(argv)
     clock = Stopwatch()
-    params = load_params()
+    params = load_params(backgrounds_params.SECTION, render_params.SECTION)
     cfg = ar_render.RenderConfig.from_params(params)
     seed = int(params["seed"])
     ids = list(params["backgrounds"]["ids"])
@@ -155,4 +155,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    stage_main("render", main)

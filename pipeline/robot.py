@@ -29,6 +29,10 @@ def _prepare_egl() -> bool:
     `import mujoco` itself fails under MUJOCO_GL=egl."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
+        # OpenGL.GL.shaders first: imported after OpenGL.EGL, its extension check fails
+        # (PyOpenGL 3.1.0: "startswith first arg must be bytes"), so pyrender could not be imported
+        # after this module (tests/test_robot.py)
+        import OpenGL.GL.shaders  # noqa: F401
         from OpenGL import EGL
     except ImportError:  # no PyOpenGL: no off-screen rendering; FK/IK are unaffected
         return False
@@ -208,7 +212,7 @@ def _hand_geoms() -> list[str]:
 
 
 @functools.lru_cache(maxsize=8)
-def load_model(board: Board = Board()) -> mujoco.MjModel:
+def load_model(board: Board) -> mujoco.MjModel:
     """The compiled MuJoCo model for this board placement (cached per board)."""
     return mujoco.MjModel.from_xml_string(build_mjcf(board))
 
@@ -217,26 +221,23 @@ def load_model(board: Board = Board()) -> mujoco.MjModel:
 class IKSettings:
     """Solver settings (params.yaml `ik.solver`)."""
 
-    orientation_cost: float = 0.05   # soft grasp-orientation task, relative to position cost 1
-    approach: tuple[float, float, float] = (0.0, 0.0, -1.0)  # finger axis target, torso frame
-    posture_cost: float = 0.05       # soft pull in phase 1 towards a posture (keeps one branch)
-    posture: tuple[float, ...] = (0.0, -1.2, 0.2, -1.3, 0.0, -0.45)  # default posture, rad
-    max_iters: int = 60              # phase 1: position + orientation + posture
-    polish_iters: int = 30           # phase 2: position only, to make the position exact
-    step_tol: float = 1e-5           # phase 1 stops when the joint step (rad, max-norm) is below
-    position_tol: float = 2e-5       # phase 2 stops when the position error (m) is below
-    damping: float = 1e-3            # Levenberg-Marquardt damping of the QP (rad^-2 scale)
+    orientation_cost: float  # soft grasp-orientation task, relative to position cost 1
+    approach: tuple[float, float, float]  # finger axis target, torso frame
+    posture_cost: float  # soft pull in phase 1 towards a posture (keeps one branch)
+    posture: tuple[float, ...]  # default posture, rad
+    max_iters: int  # phase 1: position + orientation + posture
+    polish_iters: int  # phase 2: position only, to make the position exact
+    step_tol: float  # phase 1 stops when the joint step (rad, max-norm) is below
+    position_tol: float  # phase 2 stops when the position error (m) is below
+    damping: float  # Levenberg-Marquardt damping of the QP (rad^-2 scale)
 
     @classmethod
-    def from_params(cls, p: Mapping[str, Any] | None) -> "IKSettings":
-        p = dict(p or {})
-        unknown = set(p) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"params.yaml: ik.solver: unknown keys {sorted(unknown)}")
+    def from_params(cls, p: Mapping[str, Any]) -> "IKSettings":
+        """From `ik.solver` (checked by pipeline.params.ik; every key required)."""
+        q = {k: p[k] for k in cls.__dataclass_fields__}
         for key in ("approach", "posture"):
-            if key in p:
-                p[key] = tuple(float(v) for v in p[key])
-        return cls(**p)
+            q[key] = tuple(float(v) for v in q[key])
+        return cls(**q)
 
 
 @dataclass(frozen=True)
@@ -247,9 +248,10 @@ class IKResult:
 
 
 class Robot:
-    """The MuJoCo model with one MjData: FK of the grasp site and mink IK."""
+    """The MuJoCo model with one MjData: FK of the grasp site and mink IK (IK needs `settings`;
+    without them the robot does forward kinematics only)."""
 
-    def __init__(self, board: Board = Board(), settings: IKSettings = IKSettings()):
+    def __init__(self, board: Board, settings: IKSettings | None = None):
         self.board = board
         self.settings = settings
         self.model = load_model(board)
@@ -259,6 +261,8 @@ class Robot:
         if not np.array_equal(self._qadr, np.arange(6)) or self.model.nq != 6:
             raise RuntimeError("model: the six arm joints must be its only degrees of freedom")
         self._conf = mink.Configuration(self.model)
+        if settings is None:
+            return
         self._pos_task = mink.FrameTask(GRASP_SITE, "site", position_cost=1.0, orientation_cost=0.0)
         self._axis_task = mink.AxisAlignTask(GRASP_SITE, "site", axis=FINGER_AXIS_IN_PALM,
                                              cost=settings.orientation_cost)
@@ -271,7 +275,7 @@ class Robot:
     def from_params(cls, params: Mapping[str, Any]) -> "Robot":
         """From params.yaml: backgrounds.board (placement) and ik.solver (settings)."""
         board = Board.from_params(params["backgrounds"]["board"])
-        return cls(board, IKSettings.from_params((params.get("ik") or {}).get("solver")))
+        return cls(board, IKSettings.from_params(params["ik"]["solver"]))
 
     # ---- forward kinematics -------------------------------------------------------------
     def fk(self, q: np.ndarray) -> np.ndarray:
@@ -309,6 +313,8 @@ class Robot:
         mink's configuration limit keeps every iterate within the joint limits. An unreachable
         target returns the best attempt (smallest error) with its error."""
         st = self.settings
+        if st is None:
+            raise ValueError("Robot built without IKSettings: forward kinematics only")
         target = np.asarray(target, float)
         conf = self._conf
         conf.update(np.clip(np.asarray(q0, float), LOWER, UPPER))

@@ -122,9 +122,7 @@ class CameraModel:
     def from_params(cls, cam: Mapping[str, Any]) -> "CameraModel":
         """From `backgrounds.camera`: size [w, h], fx, fy, cx, cy, dist [k1 k2 p1 p2 k3]."""
         K = np.array([[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]], [0, 0, 1]], float)
-        dist = np.asarray(cam["dist"], float)
-        if dist.shape != (5,):
-            raise ValueError(f"params.yaml: backgrounds.camera.dist: need 5 terms, got {dist.tolist()}")
+        dist = np.asarray(cam["dist"], float)  # 5 terms: pipeline.params.backgrounds
         return cls(K=K, dist=dist, size=(int(cam["size"][0]), int(cam["size"][1])))
 
     def project(self, T_cw: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -857,18 +855,15 @@ def _segments_hit_sphere(a: np.ndarray, bs: np.ndarray, centre: np.ndarray, radi
 class Sensor:
     """The camera's flaws applied after the optics."""
 
-    blur_px: float = 0.7         # Gaussian sigma of the lens/AA-filter softness, pixels
-    shot_noise: float = 0.0006   # variance per unit intensity (photon noise)
-    read_noise: float = 0.004    # std of signal-independent noise
-    vignetting: float = 0.18     # relative fall-off at the image corners
+    blur_px: float  # Gaussian sigma of the lens/AA-filter softness, pixels
+    shot_noise: float  # variance per unit intensity (photon noise)
+    read_noise: float  # std of signal-independent noise
+    vignetting: float  # relative fall-off at the image corners
 
     @classmethod
     def from_params(cls, cfg: Mapping[str, Any]) -> "Sensor":
-        known = {k: float(cfg[k]) for k in cls.__dataclass_fields__ if k in cfg}
-        unknown = set(cfg) - set(known)
-        if unknown:
-            raise ValueError(f"params.yaml: backgrounds.sensor: unknown keys {sorted(unknown)}")
-        return cls(**known)
+        """From `backgrounds.sensor` (every key required)."""
+        return cls(**{k: float(cfg[k]) for k in cls.__dataclass_fields__})
 
 
 class PhotoRenderer:

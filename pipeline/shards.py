@@ -41,7 +41,9 @@ from tqdm import tqdm
 
 from pipeline import blocks, nico_arm
 from pipeline.noise import NoiseRanges
-from pipeline.common import InputError, Stopwatch, file_sha256, get_logger, load_params, rng_for, write_json
+from pipeline.common import stage_main, InputError, remove_stale_temps, temp_dir_for, Stopwatch, file_sha256, get_logger, rng_for, write_json
+from pipeline.params.reader import ParamsError
+from pipeline.params import backgrounds as backgrounds_params, render as render_params, ik as ik_params, shards as shards_params, load_params
 
 STAGE = "shards"
 SPLITS = ("train", "val")
@@ -91,23 +93,13 @@ class ShardParams:
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "ShardParams":
         """The `shards` section of params.yaml, checked."""
-        sec = params.get("shards")
-        if not isinstance(sec, Mapping):
-            raise InputError("params.yaml", "shards", "missing section")
-        try:
-            p = cls(
-                rows_per_file=int(sec["rows_per_file"]),
-                row_group_size=int(sec["row_group_size"]),
-                shuffle=bool(sec["shuffle"]),
-                min_target_visible=float(sec["min_target_visible"]),
-                compression=str(sec["compression"]),
-            )
-        except KeyError as e:
-            raise InputError("params.yaml", f"shards.{e.args[0]}", "missing key") from e
-        if p.rows_per_file < 1 or not 1 <= p.row_group_size <= p.rows_per_file:
-            raise InputError("params.yaml", "shards", "need 1 <= row_group_size <= rows_per_file")
-        if not 0.0 <= p.min_target_visible <= 1.0:
-            raise InputError("params.yaml", "shards.min_target_visible", "must lie in [0, 1]")
+        sec = params["shards"]
+        p = cls(rows_per_file=int(sec["rows_per_file"]), row_group_size=int(sec["row_group_size"]),
+                shuffle=bool(sec["shuffle"]), min_target_visible=float(sec["min_target_visible"]),
+                compression=str(sec["compression"]))
+        if p.row_group_size > p.rows_per_file:
+            raise ParamsError("shards.row_group_size", f"{p.row_group_size}: expected <= shards.rows_per_file "
+                              f"({p.rows_per_file})")
         return p
 
 
@@ -555,10 +547,14 @@ def write_shards(plan: Plan, out_dir: Path, sp: ShardParams, phash: str) -> tupl
     run leaves the previous shards (or none) and never a mix. Returns the files per split and the
     finished temporary folder, which the caller completes (manifest) and swaps in (_swap_in).
     """
-    log = get_logger(STAGE)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    # the folder goes where atomic writes put their temporary files (.dvc/tmp/atomic, named with
+    # this process's id): one left by a killed run is removed here, by the next run
+    tmp_root = temp_dir_for(out_dir)
+    remove_stale_temps(tmp_root)
+    remove_stale_temps(out_dir.parent, names=[out_dir.name], legacy=True)  # before the process id
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{os.getpid()}.", suffix=".tmp", dir=tmp_root))
     try:
         spool_dir = tmp / ".spool"
         spool_dir.mkdir()
@@ -633,7 +629,7 @@ def write_shards(plan: Plan, out_dir: Path, sp: ShardParams, phash: str) -> tupl
 def _swap_in(tmp: Path, out_dir: Path) -> None:
     trash = None
     if out_dir.exists():
-        trash = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+        trash = tmp.with_name(f".{out_dir.name}.{os.getpid()}.old_swap.tmp")  # a stale one: remove_stale_temps
         os.replace(out_dir, trash)
     os.replace(tmp, out_dir)
     if trash is not None:
@@ -683,7 +679,7 @@ def run(params: Mapping[str, Any], etr_dir: Path = Path("data/etr"), renders_dir
     sp = ShardParams.from_params(params)
     seed = int(params["seed"])
     bg_ids = list(params["backgrounds"]["ids"])
-    target_mode = (params.get("ik") or {}).get("target", "grid")
+    target_mode = params["ik"]["target"]
     samples = load_samples(etr_dir / "samples.parquet")
     layouts = load_layout_blocks(etr_dir / "layouts.parquet")
     if target_mode == "grid":
@@ -692,7 +688,7 @@ def run(params: Mapping[str, Any], etr_dir: Path = Path("data/etr"), renders_dir
         key = "cell"
     elif target_mode == "actual":
         labels_path = ik_dir / "actual.parquet"
-        check_actual_noise(ik_dir / "summary.json", (params.get("render") or {}).get("noise") or {})
+        check_actual_noise(ik_dir / "summary.json", params["render"]["noise"])
         labels = load_actual_labels(labels_path)
         key = "sample"
     else:
@@ -728,8 +724,8 @@ def run(params: Mapping[str, Any], etr_dir: Path = Path("data/etr"), renders_dir
 
 
 def main() -> None:
-    run(load_params())
+    run(load_params(backgrounds_params.SECTION, render_params.SECTION, ik_params.SECTION, shards_params.SECTION))
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("shards", main)

@@ -29,83 +29,55 @@ from model.checkpoint import model_record, save_record, unwrap
 from model.config import ModelConfig, config_from_params
 from model.network import build_model, parameter_count
 from model.vocab import Tokenizer
-from pipeline.common import InputError, Stopwatch, get_logger, load_params, rng_for, write_json
+from pipeline.common import stage_main, InputError, Stopwatch, get_logger, rng_for, write_json
+from pipeline.params import backgrounds as backgrounds_params, train as train_params, load_params
 
 STAGE = "train"
 STATE_FILE = "state.pt"
 STATE_FORMAT = "nico-visuomotor-train-state/1"
 LOSS_KEYS = ("reg", "cls", "vis", "ground", "replay", "total")
-OPTIMIZERS = ("adam", "adamw")
-SCHEDULES = ("plateau", "cosine")
 
 
 @dataclass(frozen=True)
 class TrainParams:
     """How to train (params.yaml `train`, less the model's own keys)."""
 
-    iterations: int = 32000
-    seed: int = 0
-    batch_size: int = 1
-    lr: float = 1e-5
-    betas: tuple[float, float] = (0.9, 0.999)
-    eps: float = 1e-9
-    optimizer: str = "adam"        # adam (the paper) | adamw (decoupled weight decay)
-    weight_decay: float = 0.0
-    warmup: int = 0                # iterations of linear learning-rate warm-up from lr / 100
-    schedule: str = "plateau"      # plateau (the paper: reduce on plateau) | cosine (to 0 at `iterations`)
-    grad_clip: float = 0.0         # clip the gradients' global norm to this; 0 = off
-    plateau_every: int = 1000
-    plateau_patience: int = 2
-    plateau_factor: float = 0.1
-    checkpoint_every: int = 1000
-    log_every: int = 100
-    workers: int = 2
-    worker_start: str = "spawn"
-    pretrained: str | None = None
-    samples: int = 0               # train on the first N rows of the train split only (0 = all)
+    iterations: int
+    seed: int
+    batch_size: int
+    lr: float
+    betas: tuple[float, float]
+    eps: float
+    optimizer: str  # adam (the paper) | adamw (decoupled weight decay)
+    weight_decay: float
+    warmup: int  # iterations of linear learning-rate warm-up from lr / 100
+    schedule: str  # plateau (the paper: reduce on plateau) | cosine (to 0 at `iterations`)
+    grad_clip: float  # clip the gradients' global norm to this; 0 = off
+    plateau_every: int
+    plateau_patience: int
+    plateau_factor: float
+    checkpoint_every: int
+    log_every: int
+    workers: int
+    worker_start: str
+    pretrained: str | None
+    samples: int  # train on the first N rows of the train split only (0 = all)
 
     @classmethod
     def from_params(cls, train: Mapping[str, Any]) -> "TrainParams":
-        opt = train.get("optimizer", {})
-        d = cls()
-        tp = cls(
-            iterations=int(train.get("iterations", d.iterations)),
-            seed=int(train.get("seed", d.seed)),
-            batch_size=int(train.get("batch_size", d.batch_size)),
-            lr=float(opt.get("lr", d.lr)),
-            betas=tuple(float(b) for b in opt.get("betas", d.betas)),
-            eps=float(opt.get("eps", d.eps)),
-            optimizer=str(opt.get("name", d.optimizer)),
-            weight_decay=float(opt.get("weight_decay", d.weight_decay)),
-            warmup=int(train.get("warmup", d.warmup)),
-            schedule=str(train.get("schedule", d.schedule)),
-            grad_clip=float(train.get("grad_clip", d.grad_clip)),
-            plateau_every=int(train.get("plateau_every", d.plateau_every)),
-            plateau_patience=int(train.get("plateau_patience", d.plateau_patience)),
-            plateau_factor=float(train.get("plateau_factor", d.plateau_factor)),
-            checkpoint_every=int(train.get("checkpoint_every", d.checkpoint_every)),
-            log_every=int(train.get("log_every", d.log_every)),
-            workers=int(train.get("workers", d.workers)),
-            worker_start=str(train.get("worker_start", d.worker_start)),
-            pretrained=train.get("pretrained") or None,
-            samples=int(train.get("samples", d.samples)),
+        """From `train` (checked by pipeline.params.train; every key required)."""
+        opt = train["optimizer"]
+        return cls(
+            iterations=int(train["iterations"]), seed=int(train["seed"]), batch_size=int(train["batch_size"]),
+            lr=float(opt["lr"]), betas=tuple(float(b) for b in opt["betas"]),  # type: ignore[arg-type]
+            eps=float(opt["eps"]), optimizer=str(opt["name"]), weight_decay=float(opt["weight_decay"]),
+            warmup=int(train["warmup"]), schedule=str(train["schedule"]), grad_clip=float(train["grad_clip"]),
+            plateau_every=int(train["plateau_every"]), plateau_patience=int(train["plateau_patience"]),
+            plateau_factor=float(train["plateau_factor"]), checkpoint_every=int(train["checkpoint_every"]),
+            log_every=int(train["log_every"]), workers=int(train["workers"]),
+            worker_start=str(train["worker_start"]), pretrained=train["pretrained"] or None,
+            samples=int(train["samples"]),
         )
-        for key in ("iterations", "batch_size", "plateau_every", "checkpoint_every", "log_every"):
-            if getattr(tp, key) < 1:
-                raise InputError("params.yaml", f"train.{key}", "must be >= 1")
-        if tp.worker_start not in ("spawn", "forkserver", "fork"):
-            raise InputError("params.yaml", "train.worker_start", "expected spawn, forkserver or fork")
-        if tp.optimizer not in OPTIMIZERS:
-            raise InputError("params.yaml", "train.optimizer.name", f"{tp.optimizer!r}: expected one of {OPTIMIZERS}")
-        if tp.schedule not in SCHEDULES:
-            raise InputError("params.yaml", "train.schedule", f"{tp.schedule!r}: expected one of {SCHEDULES}")
-        if tp.samples < 0:
-            raise InputError("params.yaml", "train.samples", "must be >= 0 (0 = the whole train split)")
-        if tp.warmup < 0 or tp.grad_clip < 0 or tp.weight_decay < 0:
-            raise InputError("params.yaml", "train", "warmup, grad_clip and optimizer.weight_decay must be >= 0")
-        if tp.workers < 0 or not 0 < tp.plateau_factor < 1 or tp.lr <= 0:
-            raise InputError("params.yaml", "train", "workers >= 0, 0 < plateau_factor < 1, lr > 0")
-        return tp
 
 
 # ----------------------------------------------------------------------------- processes
@@ -508,17 +480,14 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
 
     log = get_logger(STAGE)
     d = init_distributed()
-    if "train" not in params:
-        raise InputError("params.yaml", "train", "missing section")
     train_params = params["train"]
     tp = TrainParams.from_params(train_params)
-    board = (params.get("backgrounds") or {}).get("board") or {}
-    probe = config_from_params(train_params, vocab_size=2, board=board)
+    board = params["backgrounds"]["board"]
     texts = sentences(shard_dir, "train")
-    tokenizer = build_tokenizer(texts, probe.max_tokens, shard_dir / "train")
+    tokenizer = build_tokenizer(texts, int(train_params["language"]["max_tokens"]), shard_dir / "train")
     n_train = int(read_manifest(shard_dir)["splits"]["train"])
     rows = range(min(tp.samples, n_train)) if tp.samples and tp.samples < n_train else None
-    dataset = ShardDataset(shard_dir, "train", input_size=probe.input_size, tokenizer=tokenizer,
+    dataset = ShardDataset(shard_dir, "train", input_size=tuple(train_params["input_size"]), tokenizer=tokenizer,
                            shuffle=True, seed=tp.seed, batch_size=tp.batch_size, rows=rows)
     if rows is not None and d.main:
         log.info(f"train.samples {tp.samples}: the first {len(rows)} of the {n_train} training samples")
@@ -539,8 +508,8 @@ def run(params: Mapping[str, Any], shard_dir: Path = Path("data/shards"), models
 
 
 def main() -> None:
-    run(load_params())
+    run(load_params(backgrounds_params.SECTION, train_params.SECTION))
 
 
 if __name__ == "__main__":
-    main()
+    stage_main("train", main)

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from pipeline.board import Board
+from tests.project import BOARD
 
 
 def look_at_calibration(board: Board, offset: Iterable[float] = (0.0, 0.45, 0.35)) -> dict[str, Any]:
@@ -29,7 +30,7 @@ def look_at_calibration(board: Board, offset: Iterable[float] = (0.0, 0.45, 0.35
 def write_calibrations(calib_dir: Path, background_ids: Iterable[str], board: Board | None = None) -> Path:
     """<id>.json for every background, each camera a little to the side of the previous."""
     calib_dir.mkdir(parents=True, exist_ok=True)
-    board = board or Board()
+    board = board or BOARD
     for i, bg in enumerate(background_ids):
         c = look_at_calibration(board, (0.02 * i, 0.45, 0.35))
         (calib_dir / f"{bg}.json").write_text(json.dumps(c))

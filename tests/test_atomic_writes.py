@@ -106,10 +106,10 @@ def test_stage_killed_mid_write_then_rerun_leaves_dvc_status_clean(tmp_path):
     (root / "use.py").write_text("import pathlib; pathlib.Path('sum.txt').write_text("
                                  "str(sorted(p.name for p in pathlib.Path('out').iterdir())))\n")
     ready = tmp_path / "ready.txt"
-    (root / "dvc.yaml").write_text(textwrap.dedent(f"""
+    (root / "dvc.yaml").write_text(textwrap.dedent("""
         stages:
           make:
-            cmd: python writer.py out/a.bin ${{hang}}
+            cmd: python writer.py out/a.bin ${hang}
             deps: [writer.py]
             params: [hang]
             outs: [out/a.bin]
@@ -147,3 +147,30 @@ def test_stage_killed_mid_write_then_rerun_leaves_dvc_status_clean(tmp_path):
     assert status.strip().endswith("up to date."), status
     assert not stray.exists()  # the rerun's write removed the killed writer's temporary file
     assert sorted(p.name for p in (root / "out").iterdir()) == [".gitignore", "a.bin"]  # DVC's own .gitignore
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_shards_temp_folders_of_a_killed_run_are_removed_by_the_next(tmp_path):
+    """`shards` builds its new folder in .dvc/tmp/atomic/ under its process id; the folder of a
+    killed run (and one left beside data/shards by the older code) goes at the next run."""
+    from tests.test_shards import fixture_params, make_inputs, run_stage
+
+    (tmp_path / ".dvc").mkdir()
+    dirs = make_inputs(tmp_path / "data")
+    atomic = tmp_path / TEMP_SUBDIR
+    stale = atomic / f".shards.{_dead_pid()}.abcd1234.tmp"
+    legacy = tmp_path / "data" / ".shards.abcd1234.tmp"
+    for folder in (stale, legacy):
+        (folder / "train").mkdir(parents=True)
+        (folder / "train" / "part-00000.parquet").write_bytes(b"half a shard" * 1000)
+    run_stage(dirs, fixture_params())
+    assert not stale.exists() and not legacy.exists()
+    assert sorted(atomic.iterdir()) == []  # nor anything of this run
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["calibration", "etr", "ik", "renders", "shards"]
+    run_stage(dirs, fixture_params())  # a rerun swaps the old folder out and leaves no trash
+    assert sorted(atomic.iterdir()) == []

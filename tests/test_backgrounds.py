@@ -13,9 +13,10 @@ from pipeline import backgrounds as stage
 from pipeline import scenery as sc
 from pipeline.board import Board
 from pipeline.calibration import detect_corners
-from pipeline.common import InputError, load_params
+from pipeline.common import InputError
+from pipeline.params.all_sections import load_all_params
 
-PARAMS = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+PARAMS = load_all_params(Path(__file__).resolve().parents[1] / "params.yaml")
 BG = PARAMS["backgrounds"]
 BOARD = Board.from_params(BG["board"])
 CAM = sc.CameraModel.from_params(BG["camera"])

@@ -13,9 +13,11 @@ from pipeline import calibrate as stage
 from pipeline import calibration as cal
 from pipeline.backgrounds import synthesize
 from pipeline.board import Board
-from pipeline.common import InputError, load_params
+from pipeline.common import InputError
+from pipeline.params import calibrate as calibrate_schema
+from pipeline.params.all_sections import load_all_params
 
-PARAMS = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+PARAMS = load_all_params(Path(__file__).resolve().parents[1] / "params.yaml")
 BOARD = Board.from_params(PARAMS["backgrounds"]["board"])
 K = np.array([[1200.0, 0, 960], [0, 1200, 540], [0, 0, 1]])
 
@@ -106,7 +108,7 @@ def test_missing_board_stops_with_named_photo(tmp_path, monkeypatch):
     cv2.imwrite(str(tmp_path / "bgX.png"), cv2.GaussianBlur(img, (0, 0), 3))
     intr = cal.Intrinsics(K, np.zeros(5), 0.0, [], {}, [])
     with pytest.raises(InputError) as e:
-        stage.calibrate_one("bgX", intr, BOARD, {})
+        stage.calibrate_one("bgX", intr, BOARD, PARAMS["calibrate"])
     msg = str(e.value)
     assert "bgX.png" in msg and "not found" in msg and "findChessboardCornersSB" in msg and "half size" in msg
     assert not (tmp_path / "cal" / "bgX.json").exists()
@@ -116,10 +118,10 @@ def test_known_intrinsics_and_bad_mode():
     cfg = {"intrinsics": "known", "known": {"K": K.tolist(), "dist": [0, 0, 0, 0, 0]}}
     intr = stage.shared_intrinsics(cfg, BOARD, (1920, 1080))
     assert np.allclose(intr.K, K) and intr.views_used == []
-    with pytest.raises(InputError, match="calibrate.known"):
-        stage.shared_intrinsics({"intrinsics": "known"}, BOARD, (1920, 1080))
-    with pytest.raises(InputError, match="calibrate.intrinsics"):
-        stage.shared_intrinsics({"intrinsics": "guess"}, BOARD, (1920, 1080))
+    with pytest.raises(InputError, match="calibrate.known: null: expected"):
+        stage.shared_intrinsics({"intrinsics": "known", "known": None}, BOARD, (1920, 1080))
+    with pytest.raises(InputError, match="calibrate.intrinsics: 'guess' \\(a text\\): expected one of views, known"):
+        calibrate_schema.SECTION["calibrate"].check({**PARAMS["calibrate"], "intrinsics": "guess"}, "calibrate")
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,10 @@ import pytest
 
 from pipeline.board import Board
 from pipeline.blocks import CLASS_NAMES, class_name
-from pipeline.common import InputError, atomic_path, load_params, rng_for, write_json
-from pipeline.noise import NoiseRanges, block_noise
+from pipeline.common import InputError, atomic_path, rng_for, write_json
+from pipeline.noise import block_noise
+from pipeline.params.all_sections import load_all_params
+from tests.project import NOISE
 
 
 def test_rng_for_depends_only_on_seed_and_keys():
@@ -42,7 +44,7 @@ def test_input_error_names_file_element_reason():
 
 
 def test_board_from_params_and_frames():
-    board = Board.from_params(load_params()["backgrounds"]["board"])
+    board = Board.from_params(load_all_params()["backgrounds"]["board"])
     assert board.pattern_size == (7, 7)
     corners = board.inner_corners()
     assert corners.shape == (49, 3)
@@ -58,9 +60,14 @@ def test_board_from_params_and_frames():
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3)) and np.isclose(np.linalg.det(T[:3, :3]), 1)
 
 
-def test_board_rejects_unknown_keys():
-    with pytest.raises(ValueError, match="unknown keys"):
-        Board.from_params({"squares": 8, "sqare_size": 0.03})
+def test_board_has_no_defaults_and_its_schema_rejects_unknown_keys():
+    with pytest.raises(TypeError):
+        Board()  # params.yaml is the one source of the board (it once drifted from a default here)
+    from pipeline.params.backgrounds import BOARD as BOARD_SCHEMA
+    from pipeline.params.reader import ParamsError
+
+    with pytest.raises(ParamsError, match="backgrounds.board.sqare_size: unknown key; did you mean square_size"):
+        BOARD_SCHEMA.check({"squares": 8, "sqare_size": 0.03}, "backgrounds.board")
 
 
 def test_class_names():
@@ -71,7 +78,7 @@ def test_class_names():
 
 
 def test_block_noise_ranges_and_clean_variant():
-    r = NoiseRanges()
+    r = NOISE
     clean = block_noise(0, "s", 0, 5, r)
     assert np.all(clean.scale == 1) and not clean.rotation.any() and not clean.displacement.any()
     n = block_noise(0, "s", 2, 2000, r)

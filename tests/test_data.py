@@ -1,13 +1,10 @@
 """model.data (ShardDataset, collate) and model.vocab on shards built from the stage's fixtures."""
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import torch

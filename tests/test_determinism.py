@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.common import load_params
+from pipeline.params.all_sections import load_all_params
 
 REPO = Path(__file__).resolve().parents[1]
-PARAMS = load_params(REPO / "params.yaml")
+PARAMS = load_all_params(REPO / "params.yaml")
 
 
 def tree_hashes(root: Path, *folders: str) -> dict[str, str]:

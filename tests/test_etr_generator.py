@@ -12,14 +12,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pipeline.blocks import COLOURS
-from pipeline.common import load_params
 from pipeline.etr import run
 from pipeline.etr_format import layout_faults, moved_block, read_treebank
 from pipeline.etr_generator import GeneratorParams, generate, write_treebank
 from pipeline.samples import canonical_order
 from tests.resolver import resolve
+from pipeline.params.all_sections import load_all_params
 
-PARAMS = load_params()
+PARAMS = load_all_params()
 GEN = GeneratorParams.from_params(PARAMS["etr"]["generator"])
 
 
@@ -34,11 +34,12 @@ def stage(tmp_path_factory):
 
 
 small = st.builds(
-    lambda layouts, chain, mean, decay, seed: (dataclasses.replace(
+    lambda layouts, chain, mean, decay, dead_ends, unused, seed: (dataclasses.replace(
         GEN, layouts=layouts, chain_length=chain, blocks_mean=mean, stack_height_decay=decay,
-        fully_commented_scenes=2), seed),
+        fully_commented_scenes=2, dead_end_scenes=min(dead_ends, layouts // 3),
+        unused_layouts=unused), seed),
     st.integers(3, 30), st.integers(2, 6), st.floats(2.0, 9.0), st.floats(0.2, 0.95),
-    st.integers(0, 2**31 - 1))
+    st.integers(0, 10), st.integers(0, 3), st.integers(0, 2**31 - 1))
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -46,22 +47,25 @@ small = st.builds(
 def test_generated_layouts_are_physical_and_survive_a_round_trip(tmp_path_factory, case):
     params, seed = case
     layouts, scenes, commands, comments = generate(params, seed)
-    assert len(layouts) == params.layouts
+    assert len({s.before for s in scenes}) == params.layouts
+    assert len(layouts) == params.layouts + params.dead_end_scenes + params.unused_layouts
     for lay in layouts:
         assert layout_faults(lay.blocks) == [], lay
         assert max(b.z for b in lay.blocks) < params.max_height
     folder = tmp_path_factory.mktemp("tb")
     write_treebank(folder, layouts, scenes, commands, comments)
     tb = read_treebank(folder, discard_commented=False)
-    assert tb.discarded == []
-    assert [tb.layouts[l.id] for l in layouts] == layouts
+    used = {lid for s in scenes for lid in (s.before, s.after)}
+    assert [(d.kind, d.id) for d in tb.discarded] == [("layout", str(l.id)) for l in layouts if l.id not in used]
+    assert [tb.layouts[l.id] for l in layouts if l.id in used] == [l for l in layouts if l.id in used]
     assert [tb.scenes[s.id] for s in scenes] == scenes
     assert [tb.commands[c.id] for c in commands] == commands
 
 
 def test_paper_counts(treebank):
     layouts, scenes, commands, comments = treebank
-    assert len(layouts) == 625 and len(scenes) == 1000 and len(commands) >= 3000
+    assert len({s.before for s in scenes}) == 625 and len(commands) >= 3000
+    assert len(scenes) == 1000 + GEN.dead_end_scenes
     by_id = {l.id: l for l in layouts}
     for s in scenes:
         index, why = moved_block(by_id[s.before], by_id[s.after])
@@ -130,7 +134,9 @@ def test_commented_commands_are_discarded_and_listed(stage):
     assert (d.kind == "command").sum() > 50
     assert d[d.kind == "command"].reason.str.startswith("annotated as faulty").all()
     assert ((d.kind == "scene") & (d.reason == "no usable command left for this scene")).sum() == GEN.fully_commented_scenes
-    assert stage["layouts"].layout_id.nunique() == 625
+    scenes = stage["scenes"]
+    assert scenes.before_layout_id.nunique() == 625  # the sample layouts
+    assert set(stage["layouts"].layout_id) == set(scenes.before_layout_id) | set(scenes.after_layout_id)
 
 
 def test_sample_table(stage):
@@ -174,7 +180,27 @@ def test_subset_is_the_prefix_of_the_full_table(stage, tmp_path):
 
 
 def test_seed_changes_data_and_same_seed_repeats(stage):
-    a = generate(dataclasses.replace(GEN, layouts=20), 1)
-    b = generate(dataclasses.replace(GEN, layouts=20), 1)
-    c = generate(dataclasses.replace(GEN, layouts=20), 2)
+    small = dataclasses.replace(GEN, layouts=20, dead_end_scenes=5)
+    a, b, c = generate(small, 1), generate(small, 1), generate(small, 2)
     assert a == b and a[0] != c[0]
+    with pytest.raises(ValueError, match="dead_end_scenes: made only 20 of 25: at most one per layout"):
+        generate(dataclasses.replace(GEN, layouts=20), 1)
+
+
+def test_the_treebank_takes_a_real_treebanks_structures(treebank, stage):
+    """After-layouts that start no scene, scenes sharing a before-layout, layouts in no scene: the
+    reader keeps the first (a kept scene needs it), counts only start layouts as sample layouts and
+    discards the last with its reason."""
+    layouts, scenes, commands, comments = treebank
+    starts = Counter(s.before for s in scenes)
+    in_scenes = {lid for s in scenes for lid in (s.before, s.after)}
+    dead_ends = {s.after for s in scenes} - set(starts)
+    unused = {l.id for l in layouts} - in_scenes
+    assert len(dead_ends) == GEN.dead_end_scenes > 0
+    assert len(unused) == GEN.unused_layouts > 0
+    assert sum(n >= 2 for n in starts.values()) > 0
+    kept = set(stage["layouts"].layout_id)
+    assert set(stage["samples"].layout_id) <= set(starts) and not set(stage["samples"].layout_id) & dead_ends
+    assert dead_ends & kept  # dead-end after-layouts of kept scenes stay readable
+    d = stage["discarded"]
+    assert {str(i) for i in unused} <= set(d[d.kind == "layout"].id)

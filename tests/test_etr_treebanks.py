@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from pipeline.common import InputError
 from pipeline.etr import run
 from pipeline.etr_format import read_treebank
+from tests.project import PARAMS, merged
 
 LAYOUTS = """<?xml version="1.0" encoding="UTF-8"?>
 <layouts>
@@ -126,7 +127,7 @@ def write_source(root: Path, files: dict[str, str | bytes], route: str) -> Path:
 
 
 def params_for(source: Path, **etr) -> dict:
-    return {"seed": 3, "subset": 0, "etr": {"source": str(source), "discard_commented": True, **etr},
+    return {"seed": 3, "subset": 0, "etr": {"source": str(source), "discard_commented": True, "max_words": 0, **etr},
             "backgrounds": {"ids": BACKGROUNDS, "val": ["bgC"]}}
 
 
@@ -234,7 +235,8 @@ def test_stage_exits_with_the_message_and_no_traceback(tmp_path):
     source = write_source(tmp_path, {**FILES, "commands.xml": "<commands/>"}, "folder")
     work = tmp_path / "work"
     work.mkdir()
-    (work / "params.yaml").write_text(yaml.safe_dump(params_for(source)))
+    params = merged(PARAMS, params_for(source))  # the project's params.yaml, pointed at the treebank
+    (work / "params.yaml").write_text(yaml.safe_dump(params))
     proc = subprocess.run([sys.executable, "-m", "pipeline.etr"], cwd=work, capture_output=True, text=True)
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr

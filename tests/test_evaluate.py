@@ -15,15 +15,16 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from model import metrics as M
 from model.checkpoint import load, save_model
 from model.config import ModelConfig
 from model.network import build_model
 from model.vocab import Tokenizer
 from pipeline import blocks, evaluate, nico_arm, shards
 from pipeline.board import Board
-from pipeline.common import InputError, load_params, rng_for
+from pipeline.common import InputError, rng_for
 from tests.cameras import look_at_calibration, write_calibrations
+from pipeline.params.all_sections import load_all_params
+from tests.project import eval_params
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG_W, IMG_H = 990, 540
@@ -38,11 +39,12 @@ LAYOUTS = {
     4: [("prism", "yellow", 2, 2, 0), ("cube", "white", 5, 0, 0), ("cube", "blue", 4, 4, 0)],
 }
 EVAL = {"batch_size": 3, "workers": 0, "device": "cpu", "iou_threshold": 0.5, "score_threshold": 0.0,
-        "max_detections": 20, "reach_radius": 0.5, "examples": 3, "example_score": 0.0}
+        "max_detections": 20, "reach_radius": 0.5, "examples": 3, "example_score": 0.0, "max_samples": 0,
+        "train_samples": 0}
 
 
 def board_params() -> dict[str, Any]:
-    return load_params(ROOT / "params.yaml")["backgrounds"]["board"]
+    return load_all_params(ROOT / "params.yaml")["backgrounds"]["board"]
 
 
 def box_of(x: int, y: int, z: int) -> list[float]:
@@ -234,7 +236,7 @@ def test_shuffled_path_equals_forward(built):
     model = load(built["models"])
     ds = ShardDataset(built["shards"], "val", input_size=model.config.input_size, tokenizer=model.tokenizer)
     meta = evaluate.read_split_meta(built["shards"], "val")
-    ep = evaluate.EvalParams(batch_size=4, device="cpu")
+    ep = eval_params(batch_size=4, device="cpu", max_samples=0, train_samples=0)
     inf = evaluate.run_inference(model, ds, collate, meta["sentence"].tolist(), meta["sample_id"].tolist(), ep,
                                  torch.device("cpu"), progress=False)
     np.testing.assert_allclose(inf.joints_shuffled, inf.joints, atol=1e-6)
@@ -274,10 +276,8 @@ def test_perfect_predictions(built):
 
 
 def test_bad_inputs(built, tmp_path):
-    with pytest.raises(InputError, match="evaluate"):
-        evaluate.EvalParams.from_params({})
-    with pytest.raises(InputError, match="unknown keys"):
-        evaluate.EvalParams.from_params({"evaluate": {"batch": 2}})
+    with pytest.raises(InputError, match="evaluate.device: 'gpu'"):  # the rest: tests/test_params.py
+        evaluate.EvalParams.from_params({"evaluate": {**EVAL, "device": "gpu"}})
     with pytest.raises(InputError, match="sample 'a' sentence"):
         evaluate.check_sentences(["one two three four"], ["a"], 3, Path("val"))
     lay = pd.read_parquet(built["etr"] / "layouts.parquet")

@@ -8,8 +8,8 @@ import torch
 from model.data import camera_vector
 from model.grounding import GroundedReachHead
 from model.predict import project_board_points, scaled_camera
-from pipeline.board import Board
 from tests.cameras import look_at_calibration
+from tests.project import BOARD
 
 IMAGE, INPUT = (990, 540), (496, 272)
 
@@ -20,7 +20,7 @@ def head(**kw) -> GroundedReachHead:
 
 @pytest.mark.parametrize("cell", [(0, 0, 0), (3, 5, 0), (7, 7, 2), (4, 1, 6)])
 def test_the_ray_through_a_blocks_centre_meets_its_cell_at_its_level(cell: tuple[int, int, int]) -> None:
-    board = Board()
+    board = BOARD
     calib = look_at_calibration(board)
     centre = board.cell_centre(*cell)
     u, v = project_board_points(calib, centre, IMAGE)

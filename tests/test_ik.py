@@ -10,8 +10,10 @@ import yaml
 
 from pipeline import ik
 from pipeline import robot as rb
-from pipeline.common import InputError, load_params
+from pipeline.common import InputError
 from pipeline.noise import NoiseRanges, block_noise
+from pipeline.params.all_sections import load_all_params
+from tests.project import NOISE
 
 ROOT = Path(__file__).resolve().parents[1]
 # Stated continuity bounds (rad, any joint) between consecutive steps of a reachable cell: B -> C
@@ -22,7 +24,7 @@ MAX_JUMP = {("A", "B"): 1.5, ("B", "C"): 0.8, ("C", "D"): 0.8}
 
 @pytest.fixture(scope="module")
 def params() -> dict:
-    return load_params(ROOT / "params.yaml")
+    return load_all_params(ROOT / "params.yaml")
 
 
 @pytest.fixture(scope="module")
@@ -104,14 +106,15 @@ def test_same_params_same_table(grid, params):
 
 
 def test_ik_params_validation(params):
-    bad = {**params, "ik": {**params["ik"], "target": "noisy"}}
-    with pytest.raises(InputError, match="ik.target"):
-        ik.IKParams.from_params(bad)
+    from pipeline.params import ik as ik_schema
+
+    schema = ik_schema.SECTION["ik"]
+    with pytest.raises(InputError, match="ik.target: 'noisy' \\(a text\\): expected one of grid, actual"):
+        schema.check({**params["ik"], "target": "noisy"}, "ik")
+    with pytest.raises(InputError, match="ik.hovers: unknown key; did you mean hover"):
+        schema.check({**params["ik"], "hovers": {}}, "ik")
     bad = {**params, "ik": {**params["ik"], "rest": [0, 0, 0, 0, 0, 0.5]}}  # wrist_x limit is 0
-    with pytest.raises(InputError, match="ik.rest"):
-        ik.IKParams.from_params(bad)
-    bad = {**params, "ik": {**params["ik"], "hovers": {}}}
-    with pytest.raises(InputError, match="unknown"):
+    with pytest.raises(InputError, match="ik.rest: .* within the joint limits"):
         ik.IKParams.from_params(bad)
 
 
@@ -155,13 +158,13 @@ def test_actual_target_errors_name_the_sample(robot, params):
     bad = samples.copy()
     bad.loc[3, "target_block_id"] = 5
     with pytest.raises(InputError, match=r"samples.parquet: sample 'L00001_bg03_v3': target block 5"):
-        ik.actual_targets(bad, layouts, robot.board, 1, NoiseRanges())
+        ik.actual_targets(bad, layouts, robot.board, 1, NOISE)
     bad = samples.copy()
     bad.loc[0, "layout_id"] = 99
     with pytest.raises(InputError, match="layout 99"):
-        ik.actual_targets(bad, layouts, robot.board, 1, NoiseRanges())
+        ik.actual_targets(bad, layouts, robot.board, 1, NOISE)
     with pytest.raises(InputError, match="missing"):
-        ik.actual_targets(samples.drop(columns="variant"), layouts, robot.board, 1, NoiseRanges())
+        ik.actual_targets(samples.drop(columns="variant"), layouts, robot.board, 1, NOISE)
 
 
 def test_actual_labels(robot, p, grid, params, monkeypatch):
@@ -194,7 +197,7 @@ def test_actual_labels(robot, p, grid, params, monkeypatch):
 
 def test_stage_end_to_end(tmp_path, monkeypatch):
     """`python -m pipeline.ik`'s main() in a scratch directory with ik.target: actual."""
-    params = load_params(ROOT / "params.yaml")
+    params = load_all_params(ROOT / "params.yaml")
     params["ik"]["target"] = "actual"
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     samples, layouts = fixture_etr(per_layout=4)

@@ -14,13 +14,14 @@ import pytest
 from pipeline import backgrounds, calibrate
 from pipeline import calibration as cal
 from pipeline.board import Board
-from pipeline.common import InputError, load_params, quote
+from pipeline.common import InputError, quote
 from pipeline.etr import run as etr_run
 from pipeline.etr_format import read_treebank
 from tests.test_etr_reader import COMMANDS, write_tree
+from pipeline.params.all_sections import load_all_params
 
 REPO = Path(__file__).resolve().parents[1]
-PARAMS = load_params(REPO / "params.yaml")
+PARAMS = load_all_params(REPO / "params.yaml")
 LONG = " ".join(["pick up the red cube"] * 250)  # 1,250 words, 5,249 characters
 
 

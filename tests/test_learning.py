@@ -14,8 +14,9 @@ import torch
 from model.config import ModelConfig
 from model.data import ShardDataset, collate, sentences
 from model.vocab import Tokenizer
-from pipeline.train import TrainParams, train
+from pipeline.train import train
 from tests.test_evaluate import make_inputs
+from tests.project import train_params
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -50,7 +51,7 @@ def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path) -> None:
     ds = ShardDataset(dirs["shards"], "train", input_size=SIZE, tokenizer=tok, shuffle=True, seed=0, batch_size=2,
                       rows=range(n))
     cfg = recipe_config(len(tok))
-    tp = TrainParams(iterations=300, seed=0, batch_size=2, lr=1e-3, optimizer="adamw", weight_decay=1e-4,
+    tp = train_params(iterations=300, seed=0, batch_size=2, lr=1e-3, optimizer="adamw", weight_decay=1e-4,
                      warmup=30, schedule="cosine", grad_clip=5.0, plateau_every=50, checkpoint_every=1000,
                      log_every=20, workers=0)
     out = train(cfg, tok, ds, collate, tp, tmp_path / "models", tmp_path / "state", tmp_path / "live", "fixture")

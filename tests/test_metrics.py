@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from model import metrics as M
+from tests.project import BOARD
 
 GT = np.array([[0.0, 0.0, 10.0, 10.0]])
 
@@ -136,10 +137,9 @@ def test_derangement():
 
 def test_reach_from_known_angles():
     """Grasp points from MuJoCo FK of known angles; targets and blocks placed around them."""
-    from pipeline.board import Board
     from pipeline.robot import Robot
 
-    board = Board()
+    board = BOARD
     robot = Robot(board)
     q = np.array([[0.0, -1.2, 0.2, -1.3, 0.0, -0.45], [0.3, -1.0, 0.1, -1.1, 0.2, -0.3], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     g = robot.fk_board(q)

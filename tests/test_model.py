@@ -11,6 +11,7 @@ from model.network import LossWeights, build_backbone, build_model
 from model.vocab import Tokenizer
 from pipeline.blocks import CLASS_NAMES
 from pipeline.common import InputError
+from tests.project import BOARD, PARAMS, merged
 
 SIZE = (248, 136)  # (W, H): tiny, so the tests stay fast on two shared cores
 
@@ -151,10 +152,9 @@ def test_config_round_trip_and_errors():
         tiny(backbone="vgg16")
     with pytest.raises(ValueError, match="size_divisible"):
         tiny(size_divisible=20)
-    train = {"backbone": "resnet50", "input_size": [990, 540], "loss": {"reg": 0, "cls": 1, "vis": 1},
-             "anchors": {"sizes": [30, 53, 90, 100, 150], "ratios": [0.5, 1, 1.5], "scales": [1, 1.26, 1.587]},
-             "visuomotor": {"fusion": "pooled"}}
-    c = config_from_params(train, vocab_size=40)
+    train = merged(PARAMS["train"], {"backbone": "resnet50", "input_size": [990, 540], "loss": {"reg": 0},
+                                     "anchors": {"scale_with_input": False}, "visuomotor": {"fusion": "pooled"}})
+    c = config_from_params(train, vocab_size=40, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
     assert (c.backbone, c.input_size, c.loss_reg, c.vocab_size, c.fusion) == ("resnet50", (990, 540), 0.0, 40, "pooled")
     assert c.class_names == CLASS_NAMES
     # The paper's 990 x 540 pyramid: padded to 992 x 544.
@@ -200,17 +200,17 @@ def _camera(n: int) -> torch.Tensor:
     """A camera 0.5 m above and in front of the board (fx, fy, cx, cy, R, t) for SIZE images."""
     from model.data import camera_vector
     from model.predict import scaled_camera
-    from pipeline.board import Board
     from tests.cameras import look_at_calibration
 
-    cam = camera_vector(scaled_camera(look_at_calibration(Board()), (990, 540)))
+    cam = camera_vector(scaled_camera(look_at_calibration(BOARD), (990, 540)))
     return torch.from_numpy(cam)[None].repeat(n, 1)
 
 
 def test_group_norm_everywhere_and_scaled_anchors():
-    cfg = config_from_params({"backbone": "resnet18", "input_size": [496, 272], "norm": "group", "fpn_channels": 64,
-                              "anchors": {"sizes": [30, 53, 90, 100, 150], "ratios": [0.5, 1, 1.5],
-                                          "scales": [1, 1.26, 1.587], "scale_with_input": True}}, vocab_size=12)
+    train = merged(PARAMS["train"], {"backbone": "resnet18", "input_size": [496, 272], "norm": "group",
+                                     "fpn_channels": 64, "anchors": {"sizes": [30, 53, 90, 100, 150],
+                                                                     "scale_with_input": True}})
+    cfg = config_from_params(train, vocab_size=12, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
     assert cfg.anchor_sizes == pytest.approx([30 * 496 / 990, 53 * 496 / 990, 90 * 496 / 990, 100 * 496 / 990,
                                               150 * 496 / 990], abs=1e-3)
     model = build_model(cfg)

@@ -15,11 +15,12 @@ import pytest
 from pipeline import ar_render as ar
 from pipeline.blocks import COLOUR_RGB, COLOURS
 from pipeline.board import Board
-from pipeline.common import InputError, load_params
+from pipeline.common import InputError
 from pipeline.noise import block_noise
+from pipeline.params.all_sections import load_all_params
 
 REPO = Path(__file__).resolve().parents[1]
-PARAMS = load_params(REPO / "params.yaml")
+PARAMS = load_all_params(REPO / "params.yaml")
 SEED = 7
 W, H = ar.OUTPUT_SIZE
 

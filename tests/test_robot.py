@@ -1,6 +1,8 @@
 """The MuJoCo model of NICO's left arm against the spec's figures, FK and IK."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -8,7 +10,7 @@ import pytest
 from pipeline import nico_arm
 from pipeline import robot as rb
 from pipeline.board import Board
-from pipeline.common import load_params
+from pipeline.params.all_sections import load_all_params
 
 
 def rpy_matrix(rpy) -> np.ndarray:
@@ -40,12 +42,12 @@ def manual_fk(q) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def board() -> Board:
-    return Board.from_params(load_params()["backgrounds"]["board"])
+    return Board.from_params(load_all_params()["backgrounds"]["board"])
 
 
 @pytest.fixture(scope="module")
 def robot(board) -> rb.Robot:
-    return rb.Robot(board)
+    return rb.Robot(board, rb.IKSettings.from_params(load_all_params()["ik"]["solver"]))
 
 
 def test_joint_frames_axes_limits_equal_spec(robot):
@@ -141,8 +143,23 @@ def test_ik_unreachable_keeps_best_attempt_within_limits(robot):
     assert res.error_m == pytest.approx(np.linalg.norm(robot.fk(res.q) - target))
 
 
-def test_settings_from_params_reject_unknown_keys():
-    s = rb.IKSettings.from_params(load_params()["ik"]["solver"])
-    assert s.approach == (0.0, 0.0, -1.0)
-    with pytest.raises(ValueError, match="ik.solver"):
-        rb.IKSettings.from_params({"orientation_costs": 1})
+def test_settings_from_params():
+    s = rb.IKSettings.from_params(load_all_params()["ik"]["solver"])
+    assert s.approach == (0.0, 0.0, -1.0)  # unknown keys: tests/test_params.py
+
+
+def test_a_robot_without_settings_does_forward_kinematics_only(board):
+    fk_only = rb.Robot(board)
+    assert fk_only.fk(np.zeros(6)).shape == (3,)
+    with pytest.raises(ValueError, match="forward kinematics only"):
+        fk_only.solve_ik(np.array([0.3, 0.1, 0.0]), np.zeros(6))
+
+
+def test_pyrender_imports_after_the_robot():
+    """The ik stage's module and the renderer's in one process, in this order (evaluate, tests)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "import pipeline.robot, pipeline.ar_render"], capture_output=True,
+                       text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]

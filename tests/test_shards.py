@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -15,12 +14,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.noise import NoiseRanges
 
 from pipeline import blocks, nico_arm
 from pipeline.common import InputError, rng_for
 from pipeline import shards
 from tests.cameras import write_calibrations
+from tests.project import NOISE
 
 IMG_W, IMG_H = 990, 540
 BGS = ["bg00", "bg01", "bg02"]
@@ -370,8 +369,9 @@ def test_actual_labels_and_min_visible(tmp_path: Path) -> None:
     pd.DataFrame(rows).to_parquet(dirs["ik"] / "actual.parquet", index=False)
     params = fixture_params(min_target_visible=0.55)
     params["ik"]["target"] = "actual"
+    params["render"] = {"noise": dataclasses.asdict(NOISE)}  # what the renders were drawn with
     # labels solved for other noise than the renders were drawn with are refused
-    solved = dataclasses.asdict(NoiseRanges())
+    solved = dataclasses.asdict(NOISE)
     (dirs["ik"] / "summary.json").write_text(json.dumps({"actual": {"noise": {**solved, "scale": 0.2}}}))
     with pytest.raises(InputError, match="render.noise"):
         run_stage(dirs, params)

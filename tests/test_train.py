@@ -32,6 +32,7 @@ from pipeline.common import InputError, rng_for  # noqa: E402
 from pipeline.nico_arm import JOINT_LOWER, JOINT_NAMES  # noqa: E402
 from pipeline.train import (Batches, TrainParams, build_tokenizer, init_distributed, run,  # noqa: E402
                             to_device, train)
+from tests.project import PARAMS, merged, train_params
 
 SIZE = (248, 136)
 COLOURS = ["red", "green", "blue", "yellow"]
@@ -111,8 +112,10 @@ def tiny_config(vocab: int, **kw) -> ModelConfig:
 
 
 def tiny_params(**kw) -> TrainParams:
-    base = dict(iterations=6, seed=3, lr=1e-4, plateau_every=3, checkpoint_every=2, log_every=1, workers=0)
-    return TrainParams(**{**base, **kw})
+    # the paper's optimiser and schedule (params.yaml's recipe differs), short
+    base = dict(iterations=6, seed=3, lr=1e-4, plateau_every=3, checkpoint_every=2, log_every=1, workers=0,
+                batch_size=1, optimizer="adam", weight_decay=0.0, warmup=0, schedule="plateau", grad_clip=0.0)
+    return train_params(**{**base, **kw})
 
 
 def fixed_loss(model: torch.nn.Module, tokenizer: Tokenizer, n: int) -> float:
@@ -212,15 +215,6 @@ def test_adamw_leaves_norms_and_biases_undecayed():
     assert make_optimizer(model, tiny_params()).param_groups[0]["weight_decay"] == 0.0  # the paper's Adam
 
 
-def test_bad_schedule_params_name_the_key():
-    with pytest.raises(InputError, match="train.schedule"):
-        TrainParams.from_params({"schedule": "linear"})
-    with pytest.raises(InputError, match="optimizer.name"):
-        TrainParams.from_params({"optimizer": {"name": "sgd"}})
-    with pytest.raises(InputError, match="train.samples"):
-        TrainParams.from_params({"samples": -1})
-
-
 def test_stage_on_real_shards(tmp_path):
     """pipeline.train.run() end to end on shards written by the shards stage's own fixtures
     (ShardDataset, DataLoader worker, vocabulary from the train sentences)."""
@@ -228,13 +222,13 @@ def test_stage_on_real_shards(tmp_path):
 
     dirs = make_inputs(tmp_path / "data")
     run_stage(dirs, fixture_params())
-    params = {"seed": 7, "train": {
+    params = {"seed": 7, "backgrounds": {"board": PARAMS["backgrounds"]["board"]}, "train": merged(PARAMS["train"], {
         "backbone": "resnet18", "input_size": list(SIZE), "iterations": 3, "seed": 1, "checkpoint_every": 2,
-        "log_every": 1, "workers": 1, "plateau_every": 2, "loss": {"reg": 1, "cls": 1, "vis": 1},
+        "log_every": 1, "workers": 1, "plateau_every": 2, "warmup": 0, "fpn_channels": 32,
         "language": {"max_tokens": 8, "d_model": 16, "heads": 2, "layers": 1, "ff_dim": 32},
-        "visuomotor": {"hidden": [32, 32]}}}
+        "visuomotor": {"hidden": [32, 32], "replay": 64, "replay_batch": 8}})}
     out = run(params, dirs["out"], tmp_path / "models", tmp_path / "state", tmp_path / "live")
-    assert out.step == 3 and set(out.losses) == {"reg", "cls", "vis", "total"}
+    assert out.step == 3 and {"reg", "cls", "vis", "ground", "total"} <= set(out.losses)
     model = load(tmp_path / "models")
     from model.data import sentences
 
