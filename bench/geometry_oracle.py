@@ -2,8 +2,8 @@
 every sample through the head's geometry (camera rays cut with the block levels, or the box alone)
 into the head's MLP, trained on the training backgrounds, measured on the validation ones.
 
-    python bench/geometry_oracle.py                 # both inputs, 4000 steps of batch 64
-    python bench/geometry_oracle.py --steps 1000 --batch 2
+    python -m bench.geometry_oracle                 # both inputs, 4000 steps of batch 64
+    python -m bench.geometry_oracle --steps 1000 --batch 2
 
 Reads data/shards (metadata columns only: no images). Prints train/val MSE and the ratio to the
 constant predictor per input and per validation background; writes the figures as JSON to
@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def load(shard_dir: Path, split: str, input_size: tuple[int, int]):

@@ -1,22 +1,25 @@
 """Speed of the `ik` stage's solves: the 512-cell grid (A-D) and per-sample `actual` targets.
 
 Prints measured wall times and the per-sample rate in 1 and `ik.workers` processes (the baseline
-is the single process, measured in the same run). Usage: python bench/ik_speed.py [n_samples]
+is the single process, measured in the same run), and writes them as JSON to
+reports/bench/ik_speed.json (`--json PATH` elsewhere). Usage: python -m bench.ik_speed [n_samples]
 """
 from __future__ import annotations
 
-import sys
+import argparse
 import time
+from pathlib import Path
 
 import pandas as pd
 
+from bench.figures import write_figures
 from pipeline import ik
 from pipeline import robot as rb
 from pipeline.noise import NoiseRanges
 from pipeline.params.all_sections import load_all_params
 
 
-def main(n: int = 600) -> None:
+def main(n: int = 600, json_path: Path | None = None) -> None:
     params = load_all_params()
     p = ik.IKParams.from_params(params)
     robot = rb.Robot.from_params(params)
@@ -25,6 +28,7 @@ def main(n: int = 600) -> None:
     t_grid = time.perf_counter() - t
     s = ik.summarise(grid, robot.board.levels)
     print(f"grid: 512 cells x 4 steps in {t_grid:.2f} s ({s['reachable']}/512 reachable)")
+    figures = {"grid": {"cells": 512, "steps": 4, "seconds": t_grid, "reachable": s["reachable"]}, "actual": []}
     samples = pd.read_parquet(ik.SAMPLES)
     samples = samples[samples["variant"] > 0].iloc[:n]  # noisy ones: each is a fresh solve
     layouts = pd.read_parquet(ik.LAYOUTS)
@@ -38,10 +42,22 @@ def main(n: int = 600) -> None:
         dt = time.perf_counter() - t
         rates[workers] = len(targets) / dt
         print(f"actual: {len(targets)} noisy samples, {workers} process(es): {dt:.2f} s = {rates[workers]:.0f} samples/s")
+        figures["actual"].append({"samples": len(targets), "workers": workers, "seconds": dt,
+                                  "samples_per_s": rates[workers]})
     if len(rates) > 1:
-        print(f"speed-up {p.workers} vs 1 process: {rates[p.workers] / rates[1]:.2f}x; "
-              f"full set (28,125 noisy samples) est. {28125 / rates[p.workers]:.0f} s")
+        speedup, full_s = rates[p.workers] / rates[1], 28125 / rates[p.workers]
+        print(f"speed-up {p.workers} vs 1 process: {speedup:.2f}x; "
+              f"full set (28,125 noisy samples) est. {full_s:.0f} s")
+        figures["speedup"] = {"workers": p.workers, "vs_1_process": speedup,
+                              "full_set_samples": 28125, "full_set_est_s": full_s}
+    path = write_figures("ik_speed", figures, json_path)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 600)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("n_samples", nargs="?", type=int, default=600, help="noisy samples timed (default 600)")
+    ap.add_argument("--json", type=Path, default=None, metavar="PATH",
+                    help="where to write the figures (default reports/bench/ik_speed.json)")
+    a = ap.parse_args()
+    main(a.n_samples, a.json)

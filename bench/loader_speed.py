@@ -1,12 +1,13 @@
 """Loader throughput and shard size on disk (prints measured figures; not a test).
 
-    python bench/loader_speed.py                 # data/shards when it exists, else synthetic shards
-    python bench/loader_speed.py --shards DIR --n 600 --workers 2
+    python -m bench.loader_speed                 # data/shards when it exists, else synthetic shards
+    python -m bench.loader_speed --shards DIR --n 600 --workers 2
 
 Figures: images/s of ShardDataset + DataLoader (batch 1, `--workers` workers, JPEG decoding and
 float conversion included) at the stored 990 x 540 and at the quick-run input size 248 x 136; the
 baseline is bare cv2.imdecode of the same JPEG bytes in this one process, measured in the same
-run; and MB on disk per 1,000 samples (from the manifest's file sizes).
+run; and MB on disk per 1,000 samples (from the manifest's file sizes). Writes the figures as JSON
+to reports/bench/loader_speed.json (`--json PATH` elsewhere).
 
 Without data/shards the bench builds shards with the `shards` stage itself from synthetic inputs:
 photo-like 990 x 540 JPEGs (a textured table, a checkerboard, grainy coloured blocks, sensor
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,11 +27,10 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from model import data  # noqa: E402
-from pipeline import blocks, nico_arm, shards  # noqa: E402
-from pipeline.common import rng_for  # noqa: E402
+from bench.figures import write_figures
+from model import data
+from pipeline import blocks, nico_arm, shards
+from pipeline.common import rng_for
 from pipeline.params.all_sections import load_all_params
 
 W, H = 990, 540
@@ -141,6 +140,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=400, help="images timed per configuration")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--synthetic", type=int, default=600, help="samples of the synthetic shards")
+    ap.add_argument("--json", type=Path, default=None, metavar="PATH",
+                    help="where to write the figures (default reports/bench/loader_speed.json)")
     args = ap.parse_args()
     tmp = None
     if (args.shards / "manifest.json").exists():
@@ -159,12 +160,22 @@ def main() -> None:
     print(f"size on disk: {n_bytes / 1e6:.1f} MB, {n_bytes / 1e6 / n_rows * 1000:.1f} MB per 1,000 samples "
           f"(full set of 37,500: {n_bytes / n_rows * 37500 / 1e9:.2f} GB)")
     print(f"baseline, bare cv2.imdecode 990 x 540, 1 process: {base:.0f} images/s")
+    figures = {"source": source, "split": args.split, "samples": n_rows,
+               "size_on_disk": {"MB": n_bytes / 1e6, "MB_per_1000_samples": n_bytes / 1e6 / n_rows * 1000,
+                                "full_set_samples": 37500, "full_set_GB": n_bytes / n_rows * 37500 / 1e9},
+               "baseline_bare_imdecode_images_per_s": base, "loader": []}
     for size in (None, (248, 136)):
         label = "990 x 540" if size is None else f"{size[0]} x {size[1]}"
         for workers in sorted({0, args.workers}):
             r = loader_rate(shard_dir, args.split, size, workers, args.n)
+            goal = workers == args.workers and size is None
             print(f"loader {label}, {workers} workers: {r:.0f} images/s ({r / base:.2f} x baseline)"
-                  + ("   goal >= 300" if workers == args.workers and size is None else ""), flush=True)
+                  + ("   goal >= 300" if goal else ""), flush=True)
+            figures["loader"].append({"input_size": label, "workers": workers, "images_per_s": r,
+                                      "x_baseline": r / base,
+                                      **({"goal_images_per_s": 300, "goal_met": r >= 300} if goal else {})})
+    path = write_figures("loader_speed", figures, args.json)
+    print(f"wrote {path}")
     if tmp is not None:
         tmp.cleanup()
 

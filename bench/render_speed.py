@@ -2,26 +2,26 @@
 at the same resolution (measured in the same run, interleaved), and the projected wall time of
 all 37,500 samples with the worker pool.
 
-    python bench/render_speed.py [--samples 150] [--pool-samples 240] [--workers 2]
+    python -m bench.render_speed [--samples 150] [--pool-samples 240] [--workers 2] [--json PATH]
 
 Uses data/etr + data/calibration when present (the first background with a calibration), else
-the test fixtures (a made-up camera and drawn checkerboard, random layouts).
+the test fixtures (a made-up camera and drawn checkerboard, random layouts). Writes the figures as
+JSON to reports/bench/render_speed.json (`--json PATH` elsewhere).
 """
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.figures import write_figures
+from pipeline import ar_render as ar
+from pipeline.params.all_sections import load_all_params
 
-from pipeline import ar_render as ar  # noqa: E402
-from pipeline.params.all_sections import load_all_params  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 FULL_SET = 37_500
 BACKGROUNDS = 15
@@ -42,8 +42,7 @@ def load_inputs(cfg: ar.RenderConfig, seed: int, n: int):
         blocks = ar.layout_blocks(pd.read_parquet(etr / "layouts.parquet"), cfg.board)
         specs = ar.sample_specs(samples[samples.background_id == bg].iloc[:n], blocks)
         return photo, calib, specs, f"data/etr + data/calibration/{bg}"
-    sys.path.insert(0, str(REPO / "tests"))
-    from test_render import fixture_camera, fixture_photo
+    from tests.test_render import fixture_camera, fixture_photo
 
     K, rvec, tvec = fixture_camera(cfg.board)
     photo = fixture_photo(cfg.board, K, rvec, tvec)
@@ -64,14 +63,17 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=150, help="samples timed in-process")
     ap.add_argument("--pool-samples", type=int, default=240, help="samples through the pool")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None, metavar="PATH",
+                    help="where to write the figures (default reports/bench/render_speed.json)")
     args = ap.parse_args()
     params = load_all_params(REPO / "params.yaml")
     cfg = ar.RenderConfig.from_params(params)
     seed = int(params["seed"])
     photo, calib, specs, where = load_inputs(cfg, seed, max(args.samples, args.pool_samples))
-    print(f"inputs: {where}; {len(specs)} samples, mean {np.mean([len(s.blocks) for s in specs]):.2f} "
+    mean_blocks, load = np.mean([len(s.blocks) for s in specs]), os.getloadavg()[0]
+    print(f"inputs: {where}; {len(specs)} samples, mean {mean_blocks:.2f} "
           f"blocks; output {cfg.output_size[0]} x {cfg.output_size[1]}; cpu_count {os.cpu_count()}, "
-          f"load average {os.getloadavg()[0]:.1f} (the machine is shared: absolute times vary)")
+          f"load average {load:.1f} (the machine is shared: absolute times vary)")
 
     r = ar.shared_renderer(cfg, seed)
     r.set_background(photo, calib.K, calib.rvec, calib.tvec)
@@ -100,6 +102,15 @@ def main() -> None:
           f"   ratio {full.mean() / bare.mean():.2f}   (goal <= 2.0)")
     print(f"  full sample, whole-frame readback: mean {whole.mean():6.2f} ms  median {np.median(whole):6.2f} ms"
           f"   ratio {whole.mean() / bare.mean():.2f}   (identical rows: {same})")
+    figures = {"inputs": where, "samples": len(specs), "mean_blocks": mean_blocks,
+               "output_size": list(cfg.output_size), "cpu_count": os.cpu_count(), "load_average": load,
+               "per_sample_ms": {
+                   "samples": len(full),
+                   "bare_pyrender": {"mean": bare.mean(), "median": np.median(bare)},
+                   "full_sample": {"mean": full.mean(), "median": np.median(full), "ratio": full.mean() / bare.mean(),
+                                   "goal_ratio": 2.0, "goal_met": bool(full.mean() / bare.mean() <= 2.0)},
+                   "full_sample_whole_frame": {"mean": whole.mean(), "median": np.median(whole),
+                                               "ratio": whole.mean() / bare.mean(), "identical_rows": bool(same)}}}
 
     n = min(args.pool_samples, len(specs))
     t0 = time.perf_counter()
@@ -114,6 +125,11 @@ def main() -> None:
           f"then {steady * 1e3:.2f} ms/sample wall ({1 / steady:.1f} samples/s)")
     print(f"projected wall time for {FULL_SET} samples ({BACKGROUNDS} backgrounds, one pool each): "
           f"{projected / 60:.1f} min   (goal <= 15 min)")
+    figures["pool"] = {"workers": args.workers, "samples": n, "first_sample_s": t_first, "ms_per_sample": steady * 1e3,
+                       "samples_per_s": 1 / steady, "projected_full_set_min": projected / 60, "full_set": FULL_SET,
+                       "backgrounds": BACKGROUNDS, "goal_min": 15, "goal_met": projected / 60 <= 15}
+    path = write_figures("render_speed", figures, args.json)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

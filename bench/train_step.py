@@ -1,13 +1,14 @@
 """One training step (forward + backward + Adam step, batch 1) of the visuomotor model vs a plain
 torchvision RetinaNet with the same backbone, anchors and input size, measured in the same run.
 
-    python bench/train_step.py                       # resnet18 and resnet50 at 990 x 540, CPU
-    python bench/train_step.py --backbones resnet152 --reps 20 --warmup 3   # e.g. on a GPU
+    python -m bench.train_step                       # resnet18 and resnet50 at 990 x 540, CPU
+    python -m bench.train_step --backbones resnet152 --reps 20 --warmup 3   # e.g. on a GPU
 
 Per backbone one subprocess builds the baseline, the paper's fusion and the pooled option and
 times their steps interleaved (round robin; median), so that load from other processes falls on
 all alike. Prints seconds per step, images/s, the ratio to the baseline, parameter counts, the
-training state per model (fp32 weights + gradients + Adam moments) and the process's peak memory.
+training state per model (fp32 weights + gradients + Adam moments) and the process's peak memory,
+and writes them as JSON to reports/bench/train_step.json (`--json PATH` elsewhere).
 """
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ import sys
 import time
 from pathlib import Path
 
+from bench.figures import write_figures
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def build(backbone: str, variant: str, size: tuple[int, int], device):
@@ -107,6 +109,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=2, help="timed steps per model (a CPU step takes seconds)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--json", type=Path, default=None, metavar="PATH",
+                    help="where to write the figures (default reports/bench/train_step.json)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
     size = (a.size[0], a.size[1])
@@ -117,12 +121,15 @@ def main() -> None:
           f"interleaved, median; {a.threads} thread(s)")
     print(f"{'backbone':<11}{'model':<11}{'s/step':>9}{'img/s':>8}{'ratio':>7}{'params M':>10}{'head M':>8}"
           f"{'state GiB':>10}")
+    figures = {"batch": 1, "size": list(size), "warmup": a.warmup, "reps": a.reps, "threads": a.threads,
+               "statistic": "median", "rows": [], "failed": {}}
     for backbone in a.backbones:
-        cmd = [sys.executable, __file__, "--one", backbone, "--variants", *a.variants, "--size", *map(str, size),
-               "--reps", str(a.reps), "--warmup", str(a.warmup), "--threads", str(a.threads)]
-        res = subprocess.run(cmd, capture_output=True, text=True)
+        cmd = [sys.executable, "-m", "bench.train_step", "--one", backbone, "--variants", *a.variants,
+               "--size", *map(str, size), "--reps", str(a.reps), "--warmup", str(a.warmup), "--threads", str(a.threads)]
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         if res.returncode != 0:
             print(f"{backbone:<11} failed: {res.stderr.strip().splitlines()[-1:]}")
+            figures["failed"][backbone] = "\n".join(res.stderr.strip().splitlines()[-1:])
             continue
         rows = json.loads(res.stdout.strip().splitlines()[-1])
         base = next((r["sec_per_step"] for r in rows if r["variant"] == "retinanet"), None)
@@ -130,8 +137,11 @@ def main() -> None:
             ratio = f"{r['sec_per_step'] / base:.2f}x" if base else "-"
             print(f"{backbone:<11}{r['variant']:<11}{r['sec_per_step']:>9.3f}{r['images_per_s']:>8.3f}{ratio:>7}"
                   f"{r['params_M']:>10.1f}{r['visuomotor_M']:>8.1f}{r['state_GiB']:>10.2f}   {r['device']}")
+            figures["rows"].append({**r, "ratio_to_retinanet": r["sec_per_step"] / base if base else None})
         print(f"{backbone:<11}peak memory of the process holding all {len(rows)} models: "
               f"{rows[0]['process_peak_GiB']:.2f} GiB", flush=True)
+    path = write_figures("train_step", figures, a.json)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

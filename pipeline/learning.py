@@ -170,7 +170,7 @@ def write_report(out_dir: Path = OUT) -> Path:
             f"{_f(t.get('map50'), '.3f')} |")
     oracle = out_dir / "geometry_oracle.json"
     if oracle.exists():
-        lines += ["", "Reference, perfect grounding (`python bench/geometry_oracle.py`): the head's joints MLP fed the "
+        lines += ["", "Reference, perfect grounding (`python -m bench.geometry_oracle`): the head's joints MLP fed the "
                   "TRUE target box of every sample, trained on the training backgrounds (metadata only, no images):", "",
                   "| MLP input | val MSE | x const | train x const | per val background (x const) |", "|---|---|---|---|---|"]
         for o in json.loads(oracle.read_text()):
