@@ -1,20 +1,25 @@
 # The whole pipeline at a glance: etr -> backgrounds -> calibrate -> render -> ik -> shards -> train -> evaluate
+# Code deps of a stage: its module, its library folder (datagen/<lib>, model/training, evaluation) and the
+# core/ and pipeline/params/ files it imports; tests/pipeline/test_stage_deps.py checks them against the imports.
 stages:
   etr:
     cmd: python -m pipeline.etr
     deps:
       - inputs/etr        # a real treebank goes here (etr.source: inputs/etr)
       - pipeline/etr.py
-      - pipeline/etr_format.py
-      - pipeline/etr_generator.py
-      - pipeline/etr_language.py   # the command grammar, imported by the generator
-      - pipeline/samples.py
-      - pipeline/blocks.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
-      - pipeline/params/etr.py
+      - datagen/etr
+      - core/blocks.py
+      - core/board.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/log.py
+      - core/params.py
+      - core/rng.py
+      - core/tables.py
+      - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
+      - pipeline/params/etr.py
     params:
       - seed
       - subset
@@ -29,12 +34,17 @@ stages:
     deps:
       - inputs/photos
       - pipeline/backgrounds.py
-      - pipeline/scenery.py
-      - pipeline/board.py
-      - pipeline/nico_arm.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
+      - datagen/scenery
+      - core/board.py
+      - core/camera.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/log.py
+      - core/nico_arm.py
+      - core/params.py
+      - core/rng.py
+      - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
     params:
       - seed
@@ -60,11 +70,14 @@ stages:
       cmd: python -m pipeline.calibrate ${item}
       deps:
         - pipeline/calibrate.py
-        - pipeline/calibration.py
-        - pipeline/board.py
-        - pipeline/common.py
-        - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-        - pipeline/params/reader.py
+        - datagen/calibration
+        - core/board.py
+        - core/cli.py
+        - core/errors.py
+        - core/files.py
+        - core/log.py
+        - core/params.py
+        - pipeline/params/__init__.py
         - pipeline/params/backgrounds.py
         - pipeline/params/calibrate.py
         - data/backgrounds/${item}.png
@@ -83,13 +96,20 @@ stages:
       cmd: python -m pipeline.render --background ${item}
       deps:
         - pipeline/render.py
-        - pipeline/ar_render.py
-        - pipeline/board.py
-        - pipeline/blocks.py
-        - pipeline/noise.py
-        - pipeline/common.py
-        - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-        - pipeline/params/reader.py
+        - datagen/render
+        - core/blocks.py
+        - core/board.py
+        - core/camera.py
+        - core/cli.py
+        - core/errors.py
+        - core/files.py
+        - core/log.py
+        - core/noise.py
+        - core/params.py
+        - core/renders.py
+        - core/rng.py
+        - core/tables.py
+        - pipeline/params/__init__.py
         - pipeline/params/backgrounds.py
         - pipeline/params/render.py
         - data/etr/samples.parquet
@@ -114,16 +134,23 @@ stages:
     cmd: python -m pipeline.ik
     deps:
       - pipeline/ik.py
-      - pipeline/robot.py
-      - pipeline/nico_arm.py
-      - pipeline/board.py
-      - pipeline/noise.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
+      - datagen/robot
+      - core/blocks.py
+      - core/board.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/joints.py
+      - core/log.py
+      - core/nico_arm.py
+      - core/noise.py
+      - core/params.py
+      - core/rng.py
+      - core/tables.py
+      - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
-      - pipeline/params/render.py
       - pipeline/params/ik.py
+      - pipeline/params/render.py
       # read only with ik.target: actual (per-sample noisy targets)
       - data/etr/samples.parquet
       - data/etr/layouts.parquet
@@ -142,18 +169,27 @@ stages:
     cmd: python -m pipeline.shards
     deps:
       - pipeline/shards.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
+      - datagen/shards
+      - core/blocks.py
+      - core/board.py
+      - core/camera.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/joints.py
+      - core/log.py
+      - core/nico_arm.py
+      - core/noise.py
+      - core/params.py
+      - core/renders.py
+      - core/rng.py
+      - core/shards.py
+      - core/tables.py
+      - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
-      - pipeline/params/render.py
       - pipeline/params/ik.py
+      - pipeline/params/render.py
       - pipeline/params/shards.py
-      - pipeline/blocks.py
-      - pipeline/nico_arm.py
-      - pipeline/noise.py
-      - pipeline/ar_render.py   # scale_intrinsics: each camera's K at the stored image size
-      - pipeline/board.py
       - data/etr/samples.parquet
       - data/etr/layouts.parquet
       - data/renders
@@ -173,20 +209,26 @@ stages:
     cmd: python -m pipeline.train
     deps:
       - pipeline/train.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
+      - model/checkpoint.py
+      - model/config.py
+      - model/data.py
+      - model/grounding.py
+      - model/language.py
+      - model/network.py
+      - model/training
+      - model/visuomotor.py
+      - model/vocab.py
+      - core/blocks.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/log.py
+      - core/params.py
+      - core/rng.py
+      - core/shards.py
+      - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
       - pipeline/params/train.py
-      - pipeline/blocks.py
-      - model/network.py
-      - model/language.py
-      - model/visuomotor.py
-      - model/grounding.py
-      - model/config.py
-      - model/checkpoint.py
-      - model/vocab.py
-      - model/data.py
       - data/shards
     params:
       - train
@@ -211,29 +253,36 @@ stages:
     cmd: python -m pipeline.evaluate
     deps:
       - pipeline/evaluate.py
-      - pipeline/report.py
-      - pipeline/etr_format.py     # model/predict.py reads sentences like the etr stage
-      - pipeline/etr_language.py
-      - pipeline/common.py
-      - pipeline/params/__init__.py   # params.yaml's reader and the schemas of the sections it reads
-      - pipeline/params/reader.py
-      - pipeline/params/backgrounds.py
-      - pipeline/params/ik.py
-      - pipeline/params/evaluate.py
-      - pipeline/board.py
-      - pipeline/robot.py
-      - pipeline/nico_arm.py
-      - pipeline/blocks.py
-      - model/metrics.py
-      - model/predict.py
+      - datagen/robot
+      - evaluation
       - model/checkpoint.py
-      - model/network.py
       - model/config.py
-      - model/language.py
-      - model/visuomotor.py
-      - model/grounding.py
-      - model/vocab.py
       - model/data.py
+      - model/grounding.py
+      - model/language.py
+      - model/metrics.py
+      - model/network.py
+      - model/predict.py
+      - model/visuomotor.py
+      - model/vocab.py
+      - core/blocks.py
+      - core/board.py
+      - core/camera.py
+      - core/cli.py
+      - core/errors.py
+      - core/files.py
+      - core/joints.py
+      - core/log.py
+      - core/nico_arm.py
+      - core/noise.py
+      - core/params.py
+      - core/rng.py
+      - core/shards.py
+      - core/tables.py
+      - pipeline/params/__init__.py
+      - pipeline/params/backgrounds.py
+      - pipeline/params/evaluate.py
+      - pipeline/params/ik.py
       - models
       - data/shards          # val: the evaluation; train: mean joints (constant control), block distribution
       - data/etr/layouts.parquet

@@ -73,7 +73,7 @@ calibrate:
 render:
   workers: 0             # render processes, each with its own EGL context; 0 = all cores
   jpeg_quality: 90       # of the 990 x 540 JPEG bytes in data/renders/<id>.parquet (~95 KB each)
-  noise:                 # the paper's per-block pose noise of variants 1-3 (pipeline.noise; ik reads it too)
+  noise:                 # the paper's per-block pose noise of variants 1-3 (core.noise; ik reads it too)
     scale: 0.10          # +- fraction per dimension
     rot_xy_deg: 6.0      # +- about the block's x and y axes, through its centroid
     rot_z_deg: 10.0      # +- about z
@@ -101,7 +101,7 @@ ik:
   hover: {B: 0.08, C: 0.03}              # steps B and C: grasp point this high above the target (m); D: on it
   reach_tol: 0.001                       # reachable = final (step D) grasp-site error <= this (m)
   workers: 2                             # processes for `actual` (per-sample) solves; grid runs in one
-  solver:                # pipeline.robot.IKSettings: mink + DAQP, position exact, orientation soft
+  solver:                # datagen.robot.IKSettings: mink + DAQP, position exact, orientation soft
     orientation_cost: 0.05               # grasp from above: fingers along `approach` (a soft task)
     approach: [0, 0, -1]                 # finger axis target in the torso frame: straight down
     posture_cost: 0.05                   # soft pull to `posture` (step A) or to the previous step's angles (B-D)
@@ -119,7 +119,7 @@ shards:
   min_target_visible: 0.0  # a target flagged hidden, or visible below this fraction, excludes its sample
   compression: zstd        # Parquet codec of the columns other than the JPEG bytes (stored as they are)
 
-train:                   # the CPU profile: learns from random weights in ~1 h on 2 cores (README; the paper's: `python -m pipeline.experiments queue paper`)
+train:                   # the CPU profile: learns from random weights in ~1 h on 2 cores (README; the paper's: `python -m tools.experiments queue paper`)
   backbone: resnet18     # resnet18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121 (paper: resnet152)
   pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
   norm: group            # group: GroupNorm in backbone, FPN and heads (from scratch, any batch); auto: BN, frozen with pretrained weights; batch|frozen

@@ -1,14 +1,15 @@
 """A bench's figures as JSON beside what it prints: reports/bench/<name>.json by default."""
+
 from __future__ import annotations
 
 import os
 import platform
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from pipeline.common import write_json
+from core.files import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT_DIR = ROOT / "reports" / "bench"
@@ -16,8 +17,12 @@ REPORT_DIR = ROOT / "reports" / "bench"
 
 def context() -> dict[str, Any]:
     """Where and when a figure was measured: command line, UTC time, host and its CPU count."""
-    return {"argv": list(sys.argv), "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "host": platform.node(), "cpu_count": os.cpu_count()}
+    return {
+        "argv": list(sys.argv),
+        "utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+    }
 
 
 def write_figures(name: str, figures: dict[str, Any], path: str | os.PathLike | None = None) -> Path:

@@ -11,6 +11,7 @@ reports/learning/geometry_oracle.json. A floor for the end-to-end model: it cann
 its MLP given the true box (unless its attention beats the true box), and the gap to this floor is
 what the grounding still costs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,13 +28,19 @@ def load(shard_dir: Path, split: str, input_size: tuple[int, int]):
     import pyarrow.parquet as pq
     import torch
 
-    from model.data import camera_vector, shard_files, shard_metadata
+    from core.shards import shard_files, shard_metadata
+    from model.data import camera_vector
 
     md = shard_metadata(shard_dir)
     cams = {bg: camera_vector(c) for bg, c in md["cameras"].items()}
     W, H = md["image_size"]
-    df = pd.concat([pq.read_table(f, columns=["background_id", "target_box", "joints_norm"]).to_pandas()
-                    for f in shard_files(shard_dir, split)], ignore_index=True)
+    df = pd.concat(
+        [
+            pq.read_table(f, columns=["background_id", "target_box", "joints_norm"]).to_pandas()
+            for f in shard_files(shard_dir, split)
+        ],
+        ignore_index=True,
+    )
     scale = torch.tensor([input_size[0] / W, input_size[1] / H] * 2)
     box = torch.tensor(np.stack(df["target_box"].map(np.asarray)), dtype=torch.float32) * scale
     cam = torch.from_numpy(np.stack([cams[b] for b in df["background_id"]]))
@@ -41,8 +48,9 @@ def load(shard_dir: Path, split: str, input_size: tuple[int, int]):
     return box, cam, joints, df["background_id"].to_numpy(), (W, H)
 
 
-def run(camera: bool, steps: int, batch: int, lr: float, seed: int, shard_dir: Path,
-        input_size: tuple[int, int]) -> dict:
+def run(
+    camera: bool, steps: int, batch: int, lr: float, seed: int, shard_dir: Path, input_size: tuple[int, int]
+) -> dict:
     import torch
 
     from model.grounding import GroundedReachHead
@@ -65,11 +73,19 @@ def run(camera: bool, steps: int, batch: int, lr: float, seed: int, shard_dir: P
         err_tr = ((head.mlp(gtr) - jtr) ** 2).mean(1)
     const_va = float(((jtr.mean(0) - jva) ** 2).mean())
     const_tr = float(((jtr.mean(0) - jtr) ** 2).mean())
-    return {"camera": camera, "steps": steps, "batch": batch, "lr": lr, "seconds": time.perf_counter() - t,
-            "train_mse": float(err_tr.mean()), "train_constant_mse": const_tr,
-            "val_mse": float(err_va.mean()), "val_constant_mse": const_va,
-            "val_ratio": float(err_va.mean()) / const_va,
-            "per_background": {bg: float(err_va[bgva == bg].mean()) / const_va for bg in sorted(set(bgva))}}
+    return {
+        "camera": camera,
+        "steps": steps,
+        "batch": batch,
+        "lr": lr,
+        "seconds": time.perf_counter() - t,
+        "train_mse": float(err_tr.mean()),
+        "train_constant_mse": const_tr,
+        "val_mse": float(err_va.mean()),
+        "val_constant_mse": const_va,
+        "val_ratio": float(err_va.mean()) / const_va,
+        "per_background": {bg: float(err_va[bgva == bg].mean()) / const_va for bg in sorted(set(bgva))},
+    }
 
 
 def main() -> None:
@@ -87,11 +103,13 @@ def main() -> None:
     torch.set_num_threads(1)
     rows = [run(cam, a.steps, a.batch, a.lr, a.seed, a.shards, tuple(a.input_size)) for cam in (True, False)]
     for r in rows:
-        print(f"true target box {'+ camera rays' if r['camera'] else 'alone      '}: val MSE {r['val_mse']:.4f} "
-              f"= {r['val_ratio']:.3f} x constant ({r['val_constant_mse']:.4f}); train {r['train_mse']:.4f} "
-              f"= {r['train_mse'] / r['train_constant_mse']:.3f} x; per val background "
-              + ", ".join(f"{k} {v:.3f}" for k, v in r["per_background"].items())
-              + f"; {r['steps']} steps of {r['batch']} in {r['seconds']:.1f} s")
+        print(
+            f"true target box {'+ camera rays' if r['camera'] else 'alone      '}: val MSE {r['val_mse']:.4f} "
+            f"= {r['val_ratio']:.3f} x constant ({r['val_constant_mse']:.4f}); train {r['train_mse']:.4f} "
+            f"= {r['train_mse'] / r['train_constant_mse']:.3f} x; per val background "
+            + ", ".join(f"{k} {v:.3f}" for k, v in r["per_background"].items())
+            + f"; {r['steps']} steps of {r['batch']} in {r['seconds']:.1f} s"
+        )
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(rows, indent=2) + "\n")
     print(f"wrote {a.out}")

@@ -10,6 +10,7 @@ all alike. Prints seconds per step, images/s, the ratio to the baseline, paramet
 training state per model (fp32 weights + gradients + Adam moments) and the process's peak memory,
 and writes them as JSON to reports/bench/train_step.json (`--json PATH` elsewhere).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,8 @@ def build(backbone: str, variant: str, size: tuple[int, int], device):
 
     from model.config import ModelConfig
     from model.network import build_baseline_retinanet, build_model
+    from model.training import TrainParams, make_optimizer
     from pipeline.params.all_sections import load_all_params
-    from pipeline.train import TrainParams, make_optimizer
 
     torch.manual_seed(0)
     fusion = "pooled" if variant == "pooled" else "paper"
@@ -43,9 +44,15 @@ def build(backbone: str, variant: str, size: tuple[int, int], device):
     w, h = size
     image = torch.rand(1, 3, h, w, device=device)
     scale = torch.tensor([w / 990, h / 540, w / 990, h / 540], device=device)
-    targets = [{"boxes": torch.tensor([[100.0, 80.0, 140.0, 125.0], [400.0, 200.0, 450.0, 260.0],
-                                       [700.0, 300.0, 735.0, 330.0]], device=device) * scale,
-                "labels": torch.tensor([1, 5, 12], device=device)}]
+    targets = [
+        {
+            "boxes": torch.tensor(
+                [[100.0, 80.0, 140.0, 125.0], [400.0, 200.0, 450.0, 260.0], [700.0, 300.0, 735.0, 330.0]], device=device
+            )
+            * scale,
+            "labels": torch.tensor([1, 5, 12], device=device),
+        }
+    ]
     tokens = torch.randint(2, 200, (1, 14), device=device)
     joints = torch.rand(1, 6, device=device)
 
@@ -88,14 +95,24 @@ def one(backbone: str, variants: list[str], size: tuple[int, int], reps: int, wa
     for v, (model, _) in built.items():
         sec = statistics.median(times[v])
         trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-        out.append({"backbone": backbone, "variant": v, "sec_per_step": sec, "images_per_s": 1 / sec,
-                    "params_M": parameter_count(model) / 1e6,
-                    "visuomotor_M": parameter_count(model.visuomotor) / 1e6 if v != "retinanet" else 0.0,
-                    # weights + gradients + Adam's two moments, fp32
-                    "state_GiB": 16 * trainable / 2**30,
-                    "device": "cpu" if device.type == "cpu" else torch.cuda.get_device_name()})
-    peak = (torch.cuda.max_memory_allocated() if device.type == "cuda"
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024) / 2**30
+        out.append(
+            {
+                "backbone": backbone,
+                "variant": v,
+                "sec_per_step": sec,
+                "images_per_s": 1 / sec,
+                "params_M": parameter_count(model) / 1e6,
+                "visuomotor_M": parameter_count(model.visuomotor) / 1e6 if v != "retinanet" else 0.0,
+                # weights + gradients + Adam's two moments, fp32
+                "state_GiB": 16 * trainable / 2**30,
+                "device": "cpu" if device.type == "cpu" else torch.cuda.get_device_name(),
+            }
+        )
+    peak = (
+        torch.cuda.max_memory_allocated()
+        if device.type == "cuda"
+        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    ) / 2**30
     for r in out:
         r["process_peak_GiB"] = peak
     return out
@@ -109,23 +126,55 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=2, help="timed steps per model (a CPU step takes seconds)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--json", type=Path, default=None, metavar="PATH",
-                    help="where to write the figures (default reports/bench/train_step.json)")
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="where to write the figures (default reports/bench/train_step.json)",
+    )
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
     size = (a.size[0], a.size[1])
     if a.one:
         print(json.dumps(one(a.one, a.variants, size, a.reps, a.warmup, a.threads)))
         return
-    print(f"train step, batch 1, {size[0]} x {size[1]}, {a.warmup} warm-up + {a.reps} timed steps each, "
-          f"interleaved, median; {a.threads} thread(s)")
-    print(f"{'backbone':<11}{'model':<11}{'s/step':>9}{'img/s':>8}{'ratio':>7}{'params M':>10}{'head M':>8}"
-          f"{'state GiB':>10}")
-    figures = {"batch": 1, "size": list(size), "warmup": a.warmup, "reps": a.reps, "threads": a.threads,
-               "statistic": "median", "rows": [], "failed": {}}
+    print(
+        f"train step, batch 1, {size[0]} x {size[1]}, {a.warmup} warm-up + {a.reps} timed steps each, "
+        f"interleaved, median; {a.threads} thread(s)"
+    )
+    print(
+        f"{'backbone':<11}{'model':<11}{'s/step':>9}{'img/s':>8}{'ratio':>7}{'params M':>10}{'head M':>8}"
+        f"{'state GiB':>10}"
+    )
+    figures = {
+        "batch": 1,
+        "size": list(size),
+        "warmup": a.warmup,
+        "reps": a.reps,
+        "threads": a.threads,
+        "statistic": "median",
+        "rows": [],
+        "failed": {},
+    }
     for backbone in a.backbones:
-        cmd = [sys.executable, "-m", "bench.train_step", "--one", backbone, "--variants", *a.variants,
-               "--size", *map(str, size), "--reps", str(a.reps), "--warmup", str(a.warmup), "--threads", str(a.threads)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "bench.train_step",
+            "--one",
+            backbone,
+            "--variants",
+            *a.variants,
+            "--size",
+            *map(str, size),
+            "--reps",
+            str(a.reps),
+            "--warmup",
+            str(a.warmup),
+            "--threads",
+            str(a.threads),
+        ]
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         if res.returncode != 0:
             print(f"{backbone:<11} failed: {res.stderr.strip().splitlines()[-1:]}")
@@ -135,11 +184,16 @@ def main() -> None:
         base = next((r["sec_per_step"] for r in rows if r["variant"] == "retinanet"), None)
         for r in rows:
             ratio = f"{r['sec_per_step'] / base:.2f}x" if base else "-"
-            print(f"{backbone:<11}{r['variant']:<11}{r['sec_per_step']:>9.3f}{r['images_per_s']:>8.3f}{ratio:>7}"
-                  f"{r['params_M']:>10.1f}{r['visuomotor_M']:>8.1f}{r['state_GiB']:>10.2f}   {r['device']}")
+            print(
+                f"{backbone:<11}{r['variant']:<11}{r['sec_per_step']:>9.3f}{r['images_per_s']:>8.3f}{ratio:>7}"
+                f"{r['params_M']:>10.1f}{r['visuomotor_M']:>8.1f}{r['state_GiB']:>10.2f}   {r['device']}"
+            )
             figures["rows"].append({**r, "ratio_to_retinanet": r["sec_per_step"] / base if base else None})
-        print(f"{backbone:<11}peak memory of the process holding all {len(rows)} models: "
-              f"{rows[0]['process_peak_GiB']:.2f} GiB", flush=True)
+        print(
+            f"{backbone:<11}peak memory of the process holding all {len(rows)} models: "
+            f"{rows[0]['process_peak_GiB']:.2f} GiB",
+            flush=True,
+        )
     path = write_figures("train_step", figures, a.json)
     print(f"wrote {path}")
 

@@ -1,19 +1,21 @@
 """Save and load models: one self-contained file (weights, config, vocabulary, class order) that
 `load()` turns into a ready model; plus the training state used to resume."""
+
 from __future__ import annotations
 
 import os
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
 
+from core.errors import InputError
+from core.files import atomic_path
 from model.config import ModelConfig
 from model.network import VisuomotorRetinaNet, build_model
 from model.vocab import Tokenizer
-from pipeline.common import InputError, atomic_path
 
 FORMAT = "nico-visuomotor/1"
 MODEL_FILE = "model.pt"
@@ -21,11 +23,12 @@ MODEL_FILE = "model.pt"
 
 def unwrap(model: nn.Module) -> nn.Module:
     """The bare model inside a DistributedDataParallel wrapper (or the model itself)."""
-    return model.module if hasattr(model, "module") else model
+    return cast(nn.Module, model.module) if hasattr(model, "module") else model
 
 
-def model_record(model: nn.Module, config: ModelConfig, tokenizer: Tokenizer, step: int,
-                 joints: dict[str, Any] | None = None) -> dict[str, Any]:
+def model_record(
+    model: nn.Module, config: ModelConfig, tokenizer: Tokenizer, step: int, joints: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """What a model file holds: weights on the CPU, config, vocabulary, class order, step, and
     optionally the joints' names and limits (to turn the normalised outputs into radians)."""
     bare = unwrap(model)
@@ -40,16 +43,25 @@ def model_record(model: nn.Module, config: ModelConfig, tokenizer: Tokenizer, st
     }
 
 
-def save_model(path: str | os.PathLike, model: nn.Module, config: ModelConfig, tokenizer: Tokenizer,
-               step: int, joints: dict[str, Any] | None = None) -> None:
+def save_model(
+    path: str | os.PathLike,
+    model: nn.Module,
+    config: ModelConfig,
+    tokenizer: Tokenizer,
+    step: int,
+    joints: dict[str, Any] | None = None,
+) -> None:
     """Write the self-contained model file atomically."""
     save_record(path, model_record(model, config, tokenizer, step, joints))
 
 
 def save_record(path: str | os.PathLike, record: dict[str, Any]) -> None:
-    """torch.save to a temporary name, then rename (an interrupted save leaves the old file)."""
-    with atomic_path(path) as tmp:
-        torch.save(record, tmp)
+    """torch.save to a temporary name, then rename (an interrupted save leaves the old file).
+
+    Saved through a file object: torch names the archive's inner folder after a path it is
+    given, so saving to the random temporary name made every file's bytes differ."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(record, f)
 
 
 def read_record(path: str | os.PathLike) -> dict[str, Any]:

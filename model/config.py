@@ -1,16 +1,24 @@
 """The model's configuration as one dataclass: backbone, input size, anchors, language encoder,
 visuomotor head, loss weights and detection post-processing; round-trips through plain dicts."""
+
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, cast
 
-from pipeline.blocks import CLASS_NAMES
+from core.blocks import CLASS_NAMES
 
 BACKBONES = (
-    "resnet18", "resnet34", "resnet50", "resnet101", "resnet152",
-    "mobilenet_v2", "mobilenet_v3_large", "mobilenet_v3_small", "densenet121",
+    "resnet18",
+    "resnet34",
+    "resnet50",
+    "resnet101",
+    "resnet152",
+    "mobilenet_v2",
+    "mobilenet_v3_large",
+    "mobilenet_v3_small",
+    "densenet121",
 )
 FUSIONS = ("paper", "pooled", "grounded")
 NORMS = ("auto", "batch", "frozen", "group")
@@ -81,6 +89,7 @@ class ModelConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the key when a value cannot build a model."""
+
         def bad(key: str, why: str) -> ValueError:
             return ValueError(f"model config: {key}={getattr(self, key)!r}: {why}")
 
@@ -150,7 +159,7 @@ class ModelConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
@@ -159,32 +168,53 @@ class ModelConfig:
         return cls(**d)
 
 
-def config_from_params(train: dict[str, Any], vocab_size: int, image_size: tuple[int, int],
-                       board: dict[str, Any]) -> ModelConfig:
+def config_from_params(
+    train: dict[str, Any], vocab_size: int, image_size: tuple[int, int], board: dict[str, Any]
+) -> ModelConfig:
     """The model config from params.yaml's `train` section (keys documented there; every one is
     required: params.yaml, not this class's defaults, is the pipeline's one source), the stored
     image size and the board geometry (`backgrounds.board`)."""
     lang, vm, anchors, loss = train["language"], train["visuomotor"], train["anchors"], train["loss"]
-    input_size = tuple(int(v) for v in train["input_size"])
+    input_size = cast("tuple[int, int]", tuple(int(v) for v in train["input_size"]))
     sizes = tuple(float(v) for v in anchors["sizes"])
     if anchors["scale_with_input"]:
         # the tuned sizes are pixels of a 990-wide image: keep them the same fraction of the image
         sizes = tuple(round(v * input_size[0] / ANCHOR_REFERENCE_WIDTH, 3) for v in sizes)
     return ModelConfig(
-        backbone=train["backbone"], input_size=input_size, size_divisible=int(train["size_divisible"]),
-        norm=train["norm"], trainable_layers=int(train["trainable_layers"]), fpn_channels=int(train["fpn_channels"]),
-        smooth_l1_beta=float(train["smooth_l1_beta"]), anchor_sizes=sizes,
-        anchor_ratios=tuple(anchors["ratios"]), anchor_scales=tuple(anchors["scales"]),
-        vocab_size=vocab_size, max_tokens=int(lang["max_tokens"]), d_model=int(lang["d_model"]),
-        heads=int(lang["heads"]), layers=int(lang["layers"]), ff_dim=int(lang["ff_dim"]),
+        backbone=train["backbone"],
+        input_size=input_size,
+        size_divisible=int(train["size_divisible"]),
+        norm=train["norm"],
+        trainable_layers=int(train["trainable_layers"]),
+        fpn_channels=int(train["fpn_channels"]),
+        smooth_l1_beta=float(train["smooth_l1_beta"]),
+        anchor_sizes=sizes,
+        anchor_ratios=tuple(anchors["ratios"]),
+        anchor_scales=tuple(anchors["scales"]),
+        vocab_size=vocab_size,
+        max_tokens=int(lang["max_tokens"]),
+        d_model=int(lang["d_model"]),
+        heads=int(lang["heads"]),
+        layers=int(lang["layers"]),
+        ff_dim=int(lang["ff_dim"]),
         dropout=float(lang["dropout"]),
-        visual_nodes=int(vm["visual_nodes"]), semantic_nodes=int(vm["semantic_nodes"]),
-        hidden=tuple(vm["hidden"]), fusion=vm["fusion"], pooled_size=tuple(vm["pooled_size"]),
-        camera=bool(vm["camera"]), teacher_forcing=float(vm["teacher_forcing"]),
-        feature_dim=int(vm["feature_dim"]), replay=int(vm["replay"]), replay_batch=int(vm["replay_batch"]),
+        visual_nodes=int(vm["visual_nodes"]),
+        semantic_nodes=int(vm["semantic_nodes"]),
+        hidden=tuple(vm["hidden"]),
+        fusion=vm["fusion"],
+        pooled_size=tuple(vm["pooled_size"]),
+        camera=bool(vm["camera"]),
+        teacher_forcing=float(vm["teacher_forcing"]),
+        feature_dim=int(vm["feature_dim"]),
+        replay=int(vm["replay"]),
+        replay_batch=int(vm["replay_batch"]),
         image_size=(int(image_size[0]), int(image_size[1])),
-        square_size=float(board["square_size"]), block_size=float(board["block_size"]), levels=int(board["levels"]),
-        loss_reg=float(loss["reg"]), loss_cls=float(loss["cls"]), loss_vis=float(loss["vis"]),
+        square_size=float(board["square_size"]),
+        block_size=float(board["block_size"]),
+        levels=int(board["levels"]),
+        loss_reg=float(loss["reg"]),
+        loss_cls=float(loss["cls"]),
+        loss_vis=float(loss["vis"]),
         loss_ground=float(loss["ground"]),
     )
 

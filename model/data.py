@@ -21,13 +21,14 @@ InputError naming the file; verify='hash' also compares SHA-256 digests (about 1
 data pages (the stage writes page checksums) fail in the worker with an InputError naming the
 file and row group, which the DataLoader re-raises in the main process.
 """
+
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple, Sequence
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import pyarrow as pa
@@ -35,101 +36,47 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, default_collate, get_worker_info
 
+from core.errors import InputError
+from core.files import file_sha256
+from core.rng import rng_for
+from core.shards import (
+    MANIFEST,
+    file_metadata,
+    joint_range,
+    read_manifest,
+    shard_files,
+)
 from model.vocab import PAD_ID, Tokenizer
-from pipeline.common import InputError, file_sha256, rng_for
 
-METADATA_KEY = b"nico_shards"  # = pipeline.shards.METADATA_KEY (not imported: keep model/ light)
-MANIFEST = "manifest.json"
-_COLUMNS = ("sample_id", "background_id", "sentence", "image", "boxes", "classes", "present", "block_ids", "variant",
-            "target_class", "target_box", "target_cell", "joints", "joints_norm")
-
-
-# ----------------------------------------------------------------------------- files and metadata
-
-
-def read_manifest(shard_dir: str | os.PathLike) -> dict[str, Any]:
-    """data/shards/manifest.json as a dict."""
-    path = Path(shard_dir) / MANIFEST
-    try:
-        man = json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise InputError(path, "file", "missing (has the shards stage run?)") from e
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(path, "file", f"cannot read JSON: {e}") from e
-    for key in ("splits", "files", "excluded"):
-        if key not in man:
-            raise InputError(path, key, "missing key")
-    return man
-
-
-def shard_files(shard_dir: str | os.PathLike, split: str) -> list[Path]:
-    """The split's part-*.parquet files, in name order."""
-    d = Path(shard_dir) / split
-    if not d.is_dir():
-        raise InputError(d, "folder", f"no {split!r} split here (has the shards stage run?)")
-    return sorted(d.glob("part-*.parquet"))
-
-
-def file_metadata(path: str | os.PathLike) -> dict[str, Any]:
-    """The `nico_shards` schema metadata of one shard (class names, joints, image size, hash)."""
-    path = Path(path)
-    try:
-        schema = pq.read_schema(path)
-    except (pa.ArrowException, OSError) as e:
-        raise InputError(path, "footer", f"not a readable Parquet file (truncated or corrupt?): {e}") from e
-    raw = (schema.metadata or {}).get(METADATA_KEY)
-    if raw is None:
-        raise InputError(path, "schema metadata", f"no {METADATA_KEY.decode()!r} entry: not written by pipeline.shards")
-    return json.loads(raw)
-
-
-def shard_metadata(shard_dir: str | os.PathLike, split: str = "train") -> dict[str, Any]:
-    """The metadata of the split's first shard (every shard of a run carries the same)."""
-    files = shard_files(shard_dir, split)
-    if not files:
-        raise InputError(Path(shard_dir) / split, "folder", "no part-*.parquet files")
-    return file_metadata(files[0])
-
-
-def class_names(shard_dir: str | os.PathLike, split: str = "train") -> tuple[str, ...]:
-    """Class index order of the shards."""
-    return tuple(shard_metadata(shard_dir, split)["class_names"])
-
-
-JOINT_NORMALISATION = "train_minmax"  # = pipeline.shards.JOINT_NORMALISATION
-
-
-def joint_range(md: dict[str, Any], source: str | os.PathLike = "shards") -> tuple[np.ndarray, np.ndarray]:
-    """(min, max) per joint in radians by which the shards' joints_norm were scaled (the training
-    split's label range, as the original code normalises)."""
-    if md.get("joint_normalisation") != JOINT_NORMALISATION or "joint_min" not in md:
-        raise InputError(source, "schema metadata", "joints not normalised by the training split's min/max "
-                         "(shards written before that change: rerun `dvc repro shards`)")
-    return np.asarray(md["joint_min"], float), np.asarray(md["joint_max"], float)
-
-
-def joint_limits(shard_dir: str | os.PathLike, split: str = "train") -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
-    """(joint names, min, max) in radians, in the shards' joint order: the range that maps the
-    joints onto [0, 1] (the training split's label range)."""
-    md = shard_metadata(shard_dir, split)
-    lo, hi = joint_range(md, Path(shard_dir) / split)
-    return tuple(md["joint_names"]), lo, hi
+_COLUMNS = (
+    "sample_id",
+    "background_id",
+    "sentence",
+    "image",
+    "boxes",
+    "classes",
+    "present",
+    "block_ids",
+    "variant",
+    "target_class",
+    "target_box",
+    "target_cell",
+    "joints",
+    "joints_norm",
+)
 
 
 def camera_vector(cam: dict[str, Any]) -> np.ndarray:
     """A camera {K, R, t} (K at the stored image size; R, t board -> OpenCV camera) as the 16
     numbers the model takes: fx, fy, cx, cy, R row by row, t."""
     K = np.asarray(cam["K"], np.float64)
-    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.asarray(cam["R"], np.float64).ravel(),
-                           np.asarray(cam["t"], np.float64).ravel()]).astype(np.float32)
-
-
-def denormalise(joints_norm: Any, lower: Any, upper: Any) -> Any:
-    """Normalised joints ([0, 1] over [lower, upper]) back to radians; numpy arrays or tensors."""
-    if isinstance(joints_norm, torch.Tensor):
-        lower = torch.as_tensor(lower, dtype=joints_norm.dtype, device=joints_norm.device)
-        upper = torch.as_tensor(upper, dtype=joints_norm.dtype, device=joints_norm.device)
-    return lower + joints_norm * (upper - lower)
+    return np.concatenate(
+        [
+            [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+            np.asarray(cam["R"], np.float64).ravel(),
+            np.asarray(cam["t"], np.float64).ravel(),
+        ]
+    ).astype(np.float32)
 
 
 def sentences(shard_dir: str | os.PathLike, split: str = "train") -> list[str]:
@@ -154,7 +101,9 @@ def verify_shards(shard_dir: str | os.PathLike, split: str, hash: bool = False) 
     files = shard_files(shard_dir, split)
     names = [f.name for f in files]
     if names != [e["name"] for e in listed]:
-        raise InputError(shard_dir / split, "files", f"{names} differ from the manifest's {[e['name'] for e in listed]}")
+        raise InputError(
+            shard_dir / split, "files", f"{names} differ from the manifest's {[e['name'] for e in listed]}"
+        )
     out = []
     first_md = None
     for f, entry in zip(files, listed):
@@ -200,7 +149,7 @@ def decode_image(data: Any, orig_size: tuple[int, int], size: tuple[int, int] | 
     Downscaling starts in libjpeg's DCT (reduced decoding) and ends with area resampling."""
     import cv2
 
-    size = tuple(orig_size) if size is None else tuple(size)
+    size = cast("tuple[int, int]", tuple(orig_size) if size is None else tuple(size))
     flag, _ = _reduced_flag(orig_size, size)
     full = flag == cv2.IMREAD_COLOR
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB if full else flag)
@@ -219,7 +168,8 @@ def image_tensor(data: Any, orig_size: tuple[int, int], size: tuple[int, int] | 
     OpenCV decodes (torchvision's decode_jpeg, deprecated in 0.29, was ~0.5 ms faster here)."""
     chw = torch.from_numpy(decode_image(data, orig_size, size)).permute(2, 0, 1)
     out = to_float(chw)
-    out._u8 = chw  # kept for collate's transport out of a worker (see Batch)
+    # an ad-hoc attribute, kept for collate's transport out of a worker (see Batch)
+    out._u8 = chw  # type: ignore[attr-defined]
     return out
 
 
@@ -240,10 +190,22 @@ def to_float(chw: torch.Tensor) -> torch.Tensor:
 class ShardDataset(IterableDataset):
     """Samples of one split as dicts of tensors (see the module docstring for order and errors)."""
 
-    def __init__(self, shard_dir: str | Path, split: str, input_size: tuple[int, int] | None = None,
-                 tokenizer: Tokenizer | None = None, shuffle: bool = False, seed: int = 0, *,
-                 batch_size: int = 1, shuffle_window: int = 4, rank: int | None = None,
-                 world_size: int | None = None, verify: str = "size", rows: Sequence[int] | None = None):
+    def __init__(
+        self,
+        shard_dir: str | Path,
+        split: str,
+        input_size: tuple[int, int] | None = None,
+        tokenizer: Tokenizer | None = None,
+        shuffle: bool = False,
+        seed: int = 0,
+        *,
+        batch_size: int = 1,
+        shuffle_window: int = 4,
+        rank: int | None = None,
+        world_size: int | None = None,
+        verify: str = "size",
+        rows: Sequence[int] | None = None,
+    ):
         super().__init__()
         if verify not in ("size", "hash"):
             raise ValueError(f"verify must be 'size' or 'hash', not {verify!r}")
@@ -262,7 +224,7 @@ class ShardDataset(IterableDataset):
         lo, hi = joint_range(self.meta, self.files[0])
         self.joint_lower, self.joint_upper = lo.astype(np.float32), hi.astype(np.float32)
         self.cameras = {bg: camera_vector(c) for bg, c in self.meta.get("cameras", {}).items()}
-        self.image_size = tuple(int(v) for v in self.meta["image_size"])  # stored (W, H)
+        self.image_size = cast("tuple[int, int]", tuple(int(v) for v in self.meta["image_size"]))  # stored (W, H)
         self.input_size = self.image_size if input_size is None else (int(input_size[0]), int(input_size[1]))
         self.tokenizer, self.shuffle, self.seed = tokenizer, bool(shuffle), int(seed)
         self.batch_size, self.shuffle_window = int(batch_size), int(shuffle_window)
@@ -325,14 +287,18 @@ class ShardDataset(IterableDataset):
         groups = rng.permutation(len(self._groups))
         out = []
         for w in range(0, len(groups), self.shuffle_window):
-            rows = np.concatenate([np.arange(self._groups[g][2], self._groups[g][2] + self._groups[g][3])
-                                   for g in groups[w:w + self.shuffle_window]])
+            rows = np.concatenate(
+                [
+                    np.arange(self._groups[g][2], self._groups[g][2] + self._groups[g][3])
+                    for g in groups[w : w + self.shuffle_window]
+                ]
+            )
             out.append(rows[rng.permutation(len(rows))])
         return np.concatenate(out)
 
     def rank_order(self) -> np.ndarray:
         """This rank's rows for the next iteration: its share of the epoch order, after skip."""
-        return self.epoch_order()[self.rank::self.world_size][self._skip:]
+        return self.epoch_order()[self.rank :: self.world_size][self._skip :]
 
     def _worker_rows(self) -> np.ndarray:
         rows = self.rank_order()
@@ -401,8 +367,11 @@ class ShardDataset(IterableDataset):
         )
         cam = self.cameras.get(g["background_id"][i])
         if cam is None:
-            raise InputError(g["_path"], f"sample {sid!r}", f"no camera for background {g['background_id'][i]!r} "
-                             "in the schema metadata")
+            raise InputError(
+                g["_path"],
+                f"sample {sid!r}",
+                f"no camera for background {g['background_id'][i]!r} in the schema metadata",
+            )
         item["camera"] = torch.from_numpy(cam)
         if self.tokenizer is not None:
             item["tokens"] = torch.tensor(self.tokenizer.encode(sentence), dtype=torch.long)
@@ -419,8 +388,12 @@ class _Inline(NamedTuple):
 
 
 def _pack(v: Any) -> Any:
-    if isinstance(v, torch.Tensor) and v.device.type == "cpu" and v.numel() * v.element_size() <= _INLINE_MAX \
-            and v.dtype in (torch.float32, torch.int64, torch.bool, torch.uint8):
+    if (
+        isinstance(v, torch.Tensor)
+        and v.device.type == "cpu"
+        and v.numel() * v.element_size() <= _INLINE_MAX
+        and v.dtype in (torch.float32, torch.int64, torch.bool, torch.uint8)
+    ):
         a = v.detach().contiguous().numpy()
         return _Inline(a.dtype.str, tuple(a.shape), a.tobytes())
     if isinstance(v, list):
@@ -440,7 +413,7 @@ class _U8Image(NamedTuple):
     u8: torch.Tensor
 
 
-def _rebuild_batch(packed: dict[str, Any]) -> "Batch":
+def _rebuild_batch(packed: dict[str, Any]) -> Batch:
     return Batch({k: (to_float(_unpack(v.u8)) if isinstance(v, _U8Image) else _unpack(v)) for k, v in packed.items()})
 
 
@@ -475,7 +448,8 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out["image"] = torch.stack([b["image"] for b in batch])
     u8 = [getattr(b["image"], "_u8", None) for b in batch]
     if get_worker_info() is not None and all(u is not None for u in u8):
-        out._image_u8 = u8[0].unsqueeze(0) if len(u8) == 1 else torch.stack(u8)
+        u8t = cast("list[torch.Tensor]", u8)  # none is None (checked)
+        out._image_u8 = u8t[0].unsqueeze(0) if len(u8t) == 1 else torch.stack(u8t)
         out._image_float = out["image"]
     for key in ("joints", "joints_rad", "target_box", "target_cell", "camera"):
         out[key] = default_collate([b[key] for b in batch])
@@ -489,8 +463,8 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
         tokens = torch.full((len(seqs), L), PAD_ID, dtype=torch.long)
         mask = torch.zeros((len(seqs), L), dtype=torch.bool)
         for j, s in enumerate(seqs):
-            tokens[j, :len(s)] = s
-            mask[j, :len(s)] = True
+            tokens[j, : len(s)] = s
+            mask[j, : len(s)] = True
         out["tokens"] = tokens
         out["token_mask"] = mask
     return out

@@ -16,9 +16,11 @@ Replay (training only): the MLP also fits `replay_batch` (true target box, camer
 triples drawn from the last `replay` training samples seen, so that it learns the box-to-joints
 geometry from many samples per step rather than from the batch's two.
 """
+
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -56,8 +58,15 @@ class GroundingTower(nn.Module):
     one grounding logit per anchor (the tower's own plus the scaled dot product of a per-anchor
     embedding with the sentence's query) and the hidden map the attended features are read from."""
 
-    def __init__(self, in_channels: int, num_anchors: int, d_model: int, layers: int = 2,
-                 norm_layer: Callable[[int], nn.Module] | None = None, embed_dim: int = 32):
+    def __init__(
+        self,
+        in_channels: int,
+        num_anchors: int,
+        d_model: int,
+        layers: int = 2,
+        norm_layer: Callable[[int], nn.Module] | None = None,
+        embed_dim: int = 32,
+    ):
         super().__init__()
         self.embed_dim = embed_dim
         self.embed = nn.Conv2d(in_channels, num_anchors * embed_dim, 1)
@@ -71,10 +80,11 @@ class GroundingTower(nn.Module):
             self.films.append(FiLM(d_model, in_channels))
         self.logits = nn.Conv2d(in_channels, num_anchors, 1)
         for c in self.convs:
-            nn.init.normal_(c.weight, std=0.01)
-            nn.init.zeros_(c.bias)
+            conv = cast(nn.Conv2d, c)  # the ModuleList holds the Conv2d appended above
+            nn.init.normal_(conv.weight, std=0.01)
+            nn.init.zeros_(cast(Tensor, conv.bias))  # Conv2d's default bias=True
         nn.init.normal_(self.logits.weight, std=0.01)
-        nn.init.zeros_(self.logits.bias)
+        nn.init.zeros_(cast(Tensor, self.logits.bias))
         self.num_anchors = num_anchors
 
     def forward(self, f: Tensor, s: Tensor, image_wh: tuple[float, float], stride: float) -> tuple[Tensor, Tensor]:
@@ -87,20 +97,34 @@ class GroundingTower(nn.Module):
             x = F.relu(film(norm(conv(x)), s))
         logits = self.logits(x)  # [B, A, H, W] -> torchvision's anchor order (h, w, a)
         emb = self.embed(x).view(b, self.num_anchors, self.embed_dim, h, w)
-        dot = torch.einsum("baehw,be->bahw", emb, self.query(s)) / self.embed_dim ** 0.5
+        dot = torch.einsum("baehw,be->bahw", emb, self.query(s)) / self.embed_dim**0.5
         return (logits + dot).permute(0, 2, 3, 1).reshape(b, -1), x
 
 
 class GroundedReachHead(nn.Module):
     """Sentence-conditioned attention over the anchors -> attended box (+ camera) -> joints."""
 
-    def __init__(self, in_channels: int, num_anchors: int, d_model: int, input_size: tuple[int, int],
-                 image_size: tuple[int, int], strides: tuple[int, ...] = (8, 16, 32, 64, 128),
-                 hidden: tuple[int, ...] = (256, 256), joints: int = 6, camera: bool = True,
-                 tower_layers: int = 2, feature_dim: int = 0, square_size: float = 0.03,
-                 block_size: float = 0.026, levels: int = 8, teacher_forcing: float = 0.5,
-                 replay: int = 0, replay_batch: int = 64,
-                 norm_layer: Callable[[int], nn.Module] | None = None):
+    def __init__(
+        self,
+        in_channels: int,
+        num_anchors: int,
+        d_model: int,
+        input_size: tuple[int, int],
+        image_size: tuple[int, int],
+        strides: tuple[int, ...] = (8, 16, 32, 64, 128),
+        hidden: tuple[int, ...] = (256, 256),
+        joints: int = 6,
+        camera: bool = True,
+        tower_layers: int = 2,
+        feature_dim: int = 0,
+        square_size: float = 0.03,
+        block_size: float = 0.026,
+        levels: int = 8,
+        teacher_forcing: float = 0.5,
+        replay: int = 0,
+        replay_batch: int = 64,
+        norm_layer: Callable[[int], nn.Module] | None = None,
+    ):
         super().__init__()
         if replay and feature_dim:
             raise ValueError("replay fits the MLP on stored boxes: it needs feature_dim 0")
@@ -137,15 +161,16 @@ class GroundedReachHead(nn.Module):
         logits_all = torch.cat(logits, 1)
         alpha = logits_all.softmax(1)
         # attended features: each location's hidden vector weighted by its anchors' attention
-        out, i0 = 0, 0
+        out: Tensor | int = 0
+        i0 = 0
         a = self.tower.num_anchors
         for x in hidden:
             b, c, h, w = x.shape
             n = h * w * a
-            wloc = alpha[:, i0:i0 + n].view(b, h * w, a).sum(2)  # [B, HW]
+            wloc = alpha[:, i0 : i0 + n].view(b, h * w, a).sum(2)  # [B, HW]
             out = out + torch.einsum("bl,bcl->bc", wloc, x.flatten(2))
             i0 += n
-        return logits_all, out
+        return logits_all, cast(Tensor, out)  # a Tensor: the features hold at least one level
 
     def geometry(self, box: Tensor, camera: Tensor | None) -> Tensor:
         """Features of the attended box [B, 4] (x1 y1 x2 y2, input pixels)."""
@@ -153,8 +178,9 @@ class GroundedReachHead(nn.Module):
         sy = self.image_size[1] / self.input_size[1]
         cx, cy = (box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2
         bw, bh = (box[:, 2] - box[:, 0]).clamp(min=0), (box[:, 3] - box[:, 1]).clamp(min=0)
-        plain = torch.stack([cx / self.input_size[0], cy / self.input_size[1],
-                             bw / self.input_size[0], bh / self.input_size[1]], 1)
+        plain = torch.stack(
+            [cx / self.input_size[0], cy / self.input_size[1], bw / self.input_size[0], bh / self.input_size[1]], 1
+        )
         if not self.camera:
             return plain
         if camera is None:
@@ -165,8 +191,8 @@ class GroundedReachHead(nn.Module):
         u, v = cx * sx, cy * sy  # stored-image pixels, where K holds
         d_cam = torch.stack([(u - ccx) / fx, (v - ccy) / fy, torch.ones_like(u)], 1)
         Rt = R.transpose(1, 2)
-        centre = -(Rt @ t[..., None])[..., 0]          # camera centre, board frame (m)
-        ray = (Rt @ d_cam[..., None])[..., 0]          # direction with unit camera depth
+        centre = -(Rt @ t[..., None])[..., 0]  # camera centre, board frame (m)
+        ray = (Rt @ d_cam[..., None])[..., 0]  # direction with unit camera depth
         z = (torch.arange(self.levels, device=box.device, dtype=box.dtype) + 0.5) * self.block_size
         dz = torch.where(ray[:, 2:3].abs() < 1e-6, torch.full_like(ray[:, 2:3], -1e-6), ray[:, 2:3])
         depth = ((z[None] - centre[:, 2:3]) / dz).clamp(0.0, 5.0)  # [B, levels]: camera depth at each plane
@@ -177,8 +203,15 @@ class GroundedReachHead(nn.Module):
         per_level = torch.stack([px, py, mw, mh], 2).flatten(1)
         return torch.cat([per_level, centre / 0.5, plain], 1)
 
-    def forward(self, features: list[Tensor], encoding: Tensor, mask: Tensor, boxes: Tensor,
-                camera: Tensor | None = None, target_boxes: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self,
+        features: list[Tensor],
+        encoding: Tensor,
+        mask: Tensor,
+        boxes: Tensor,
+        camera: Tensor | None = None,
+        target_boxes: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """(normalised joints [B, joints], grounding logits [B, N]); boxes [B, N, 4] per anchor.
 
         Training with target_boxes: each sample's attended box is replaced by its true target box
@@ -203,7 +236,7 @@ class GroundedReachHead(nn.Module):
         cam = camera if camera is not None else torch.zeros(len(joints), 16, device=joints.device)
         rows = torch.cat([target_boxes.detach().float(), cam.detach().float(), joints.detach().float()], 1)
         self._memory.append(rows)
-        memory = torch.cat(self._memory)[-self.replay:]
+        memory = torch.cat(self._memory)[-self.replay :]
         self._memory = [memory]
         pick = torch.randint(0, len(memory), (self.replay_batch,), device=memory.device)
         m = memory[pick]

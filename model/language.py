@@ -1,4 +1,5 @@
 """The language encoder: token ids -> one vector per token, by a Transformer encoder."""
+
 from __future__ import annotations
 
 import torch
@@ -13,8 +14,16 @@ class LanguageEncoder(nn.Module):
     head's dense layer always sees the same width whatever the sentence length.
     """
 
-    def __init__(self, vocab_size: int, max_tokens: int, d_model: int = 128, heads: int = 4,
-                 layers: int = 2, ff_dim: int = 256, dropout: float = 0.1):
+    def __init__(
+        self,
+        vocab_size: int,
+        max_tokens: int,
+        d_model: int = 128,
+        heads: int = 4,
+        layers: int = 2,
+        ff_dim: int = 256,
+        dropout: float = 0.1,
+    ):
         super().__init__()
         self.max_tokens = max_tokens
         self.d_model = d_model
@@ -32,8 +41,9 @@ class LanguageEncoder(nn.Module):
         if (lengths == 0).any():
             raise ValueError("a sentence has no tokens")
         if int(lengths.max()) > self.max_tokens:
-            raise ValueError(f"a sentence has {int(lengths.max())} tokens; the model takes at most "
-                             f"max_tokens={self.max_tokens}")
+            raise ValueError(
+                f"a sentence has {int(lengths.max())} tokens; the model takes at most max_tokens={self.max_tokens}"
+            )
         tokens, mask = tokens[:, : self.max_tokens], mask[:, : self.max_tokens]
         extra = self.max_tokens - tokens.shape[1]
         if extra:

@@ -10,11 +10,13 @@ mean over the classes with at least one ground-truth box.
 
 Everything here works on numpy arrays; no model, no files.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,9 +59,15 @@ class ImageMatch:
     cells: np.ndarray  # [N, 2] int
 
 
-def match_image(det_boxes: np.ndarray, det_scores: np.ndarray, det_labels: np.ndarray,
-                gt_boxes: np.ndarray, gt_labels: np.ndarray, gt_cells: np.ndarray | None = None,
-                iou_threshold: float = 0.5) -> ImageMatch:
+def match_image(
+    det_boxes: np.ndarray,
+    det_scores: np.ndarray,
+    det_labels: np.ndarray,
+    gt_boxes: np.ndarray,
+    gt_labels: np.ndarray,
+    gt_cells: np.ndarray | None = None,
+    iou_threshold: float = 0.5,
+) -> ImageMatch:
     """VOC matching of one image's detections to its ground truth (see the module docstring)."""
     det_boxes = np.asarray(det_boxes, float).reshape(-1, 4)
     det_scores = np.asarray(det_scores, float).reshape(-1)
@@ -70,8 +78,9 @@ def match_image(det_boxes: np.ndarray, det_scores: np.ndarray, det_labels: np.nd
         raise ValueError(f"detections: {len(det_boxes)} boxes, {len(det_scores)} scores, {len(det_labels)} labels")
     if len(gt_boxes) != len(gt_labels):
         raise ValueError(f"ground truth: {len(gt_boxes)} boxes, {len(gt_labels)} labels")
-    gt_cells = (np.full((len(gt_boxes), 2), -1, np.int64) if gt_cells is None
-                else np.asarray(gt_cells, np.int64).reshape(-1, 2))
+    gt_cells = (
+        np.full((len(gt_boxes), 2), -1, np.int64) if gt_cells is None else np.asarray(gt_cells, np.int64).reshape(-1, 2)
+    )
     if len(gt_cells) != len(gt_boxes):
         raise ValueError(f"ground truth: {len(gt_boxes)} boxes, {len(gt_cells)} cells")
     n = len(det_boxes)
@@ -96,8 +105,8 @@ def match_image(det_boxes: np.ndarray, det_scores: np.ndarray, det_labels: np.nd
 
 @dataclass
 class ClassResult:
-    ap: float | None        # None: no ground-truth box of this class
-    instances: int          # ground-truth boxes
+    ap: float | None  # None: no ground-truth box of this class
+    instances: int  # ground-truth boxes
     detections: int
     precision: np.ndarray = field(repr=False)
     recall: np.ndarray = field(repr=False)
@@ -123,16 +132,20 @@ def mean_defined(values: Sequence[float | None]) -> float | None:
 
 @dataclass
 class DetectionResult:
-    map50: float | None                     # None: no ground truth at all
+    map50: float | None  # None: no ground truth at all
     classes: list[ClassResult]
     per_cell: dict[tuple[int, int], dict[str, Any]]  # (x, y) -> map, instances, detections
     detections: int
-    unattributed_detections: int            # false positives overlapping no ground-truth box
+    unattributed_detections: int  # false positives overlapping no ground-truth box
     iou_threshold: float
 
 
-def evaluate_detections(detections: Sequence[Mapping[str, Any]], ground_truth: Sequence[Mapping[str, Any]],
-                        num_classes: int, iou_threshold: float = 0.5) -> DetectionResult:
+def evaluate_detections(
+    detections: Sequence[Mapping[str, Any]],
+    ground_truth: Sequence[Mapping[str, Any]],
+    num_classes: int,
+    iou_threshold: float = 0.5,
+) -> DetectionResult:
     """VOC mAP over a dataset. detections[i]: boxes [N, 4], scores [N], labels [N];
     ground_truth[i]: boxes [M, 4], labels [M] and optionally cells [M, 2] (grid x, y) for the
     per-cell mAP (the mean over the classes with ground truth in that cell, each class's AP from
@@ -143,8 +156,9 @@ def evaluate_detections(detections: Sequence[Mapping[str, Any]], ground_truth: S
     gt_labels, gt_cells = [], []
     for i, (d, g) in enumerate(zip(detections, ground_truth)):
         try:
-            m = match_image(d["boxes"], d["scores"], d["labels"], g["boxes"], g["labels"], g.get("cells"),
-                            iou_threshold)
+            m = match_image(
+                d["boxes"], d["scores"], d["labels"], g["boxes"], g["labels"], g.get("cells"), iou_threshold
+            )
         except ValueError as e:
             raise ValueError(f"image {i}: {e}") from e
         labels = np.asarray(g["labels"], np.int64).reshape(-1)
@@ -153,8 +167,9 @@ def evaluate_detections(detections: Sequence[Mapping[str, Any]], ground_truth: S
         matches.append(m)
         gt_labels.append(labels)
         cells = g.get("cells")
-        gt_cells.append(np.full((len(labels), 2), -1, np.int64) if cells is None
-                        else np.asarray(cells, np.int64).reshape(-1, 2))
+        gt_cells.append(
+            np.full((len(labels), 2), -1, np.int64) if cells is None else np.asarray(cells, np.int64).reshape(-1, 2)
+        )
     tp = np.concatenate([m.tp for m in matches]) if matches else np.zeros(0, bool)
     lab = np.concatenate([m.labels for m in matches]) if matches else np.zeros(0, np.int64)
     sc = np.concatenate([m.scores for m in matches]) if matches else np.zeros(0)
@@ -178,11 +193,18 @@ def evaluate_detections(detections: Sequence[Mapping[str, Any]], ground_truth: S
         for k in np.unique(glab[in_cell_gt]):
             sel = in_cell_det & (lab == k)
             aps[int(k)] = class_ap(sc[sel], tp[sel], int((in_cell_gt & (glab == k)).sum()))[0]
-        per_cell[(x, y)] = {"map": mean_defined(list(aps.values())), "instances": int(in_cell_gt.sum()),
-                            "detections": int(in_cell_det.sum()), "ap": aps}
+        per_cell[(x, y)] = {
+            "map": mean_defined(list(aps.values())),
+            "instances": int(in_cell_gt.sum()),
+            "detections": int(in_cell_det.sum()),
+            "ap": aps,
+        }
     return DetectionResult(
-        map50=mean_defined([c.ap for c in classes]), classes=classes, per_cell=per_cell,
-        detections=int(len(tp)), unattributed_detections=int(((dcell[:, 0] < 0) & ~tp).sum()),
+        map50=mean_defined([c.ap for c in classes]),
+        classes=classes,
+        per_cell=per_cell,
+        detections=int(len(tp)),
+        unattributed_detections=int(((dcell[:, 0] < 0) & ~tp).sum()),
         iou_threshold=float(iou_threshold),
     )
 
@@ -198,7 +220,7 @@ class Correlation:
     reason: str | None  # why r is undefined, when it is
 
 
-def pearson(x: Sequence[float], y: Sequence[float]) -> Correlation:
+def pearson(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> Correlation:
     """scipy.stats.pearsonr with the degenerate cases named instead of NaN: fewer than three
     pairs, or a constant variable (r undefined)."""
     from scipy.stats import pearsonr
@@ -243,10 +265,15 @@ def _groups(pred: np.ndarray, true: np.ndarray, keys: np.ndarray) -> dict[int, d
     return out
 
 
-def visuomotor_metrics(pred_norm: np.ndarray, true_norm: np.ndarray, lower: Sequence[float],
-                       upper: Sequence[float], joint_names: Sequence[str],
-                       n_blocks: Sequence[int] | None = None,
-                       variants: Sequence[int] | None = None) -> dict[str, Any]:
+def visuomotor_metrics(
+    pred_norm: np.ndarray,
+    true_norm: np.ndarray,
+    lower: Sequence[float] | np.ndarray,
+    upper: Sequence[float] | np.ndarray,
+    joint_names: Sequence[str],
+    n_blocks: Sequence[int] | np.ndarray | None = None,
+    variants: Sequence[int] | np.ndarray | None = None,
+) -> dict[str, Any]:
     """MSE on the normalised joints (the paper's figure), per-joint MSE, per-joint absolute error
     in degrees (mean, RMS, 95th percentile; radians via the limits), MSE by number of blocks."""
     pred = np.asarray(pred_norm, float).reshape(-1, len(joint_names))
@@ -260,7 +287,7 @@ def visuomotor_metrics(pred_norm: np.ndarray, true_norm: np.ndarray, lower: Sequ
         "samples": int(len(pred)),
         "mse_per_joint": {n: float(v) for n, v in zip(joint_names, np.mean((pred - true) ** 2, axis=0))},
         "mae_deg": {n: float(v) for n, v in zip(joint_names, err_deg.mean(axis=0))},
-        "rmse_deg": {n: float(v) for n, v in zip(joint_names, np.sqrt(np.mean(err_deg ** 2, axis=0)))},
+        "rmse_deg": {n: float(v) for n, v in zip(joint_names, np.sqrt(np.mean(err_deg**2, axis=0)))},
         "p95_deg": {n: float(v) for n, v in zip(joint_names, np.percentile(err_deg, 95, axis=0))},
         "mae_deg_mean": float(err_deg.mean()),
     }
@@ -295,14 +322,15 @@ def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
 
 @dataclass
 class ReachSample:
-    distance_m: np.ndarray      # grasp site to the target block centre
-    success: np.ndarray         # distance within the radius
-    wrong_object: np.ndarray    # the block nearest the grasp site is not the target
+    distance_m: np.ndarray  # grasp site to the target block centre
+    success: np.ndarray  # distance within the radius
+    wrong_object: np.ndarray  # the block nearest the grasp site is not the target
     nearest_distance_m: np.ndarray
 
 
-def reach_samples(grasp: np.ndarray, target: np.ndarray, blocks: Sequence[np.ndarray],
-                  target_index: Sequence[int], radius_m: float) -> ReachSample:
+def reach_samples(
+    grasp: np.ndarray, target: np.ndarray, blocks: Sequence[np.ndarray], target_index: Sequence[int], radius_m: float
+) -> ReachSample:
     """Per sample: grasp-site position [N, 3] and target centre [N, 3] (board frame, metres);
     blocks[i]: centres [n_i, 3] of every block of sample i's scene, target_index[i] the target's
     row in it."""
@@ -326,14 +354,19 @@ def reach_samples(grasp: np.ndarray, target: np.ndarray, blocks: Sequence[np.nda
     return ReachSample(dist, dist <= radius_m, wrong, nearest)
 
 
-def reach_metrics(r: ReachSample, same_class_counts: Sequence[int] | None = None,
-                  radius_m: float | None = None) -> dict[str, Any]:
+def reach_metrics(
+    r: ReachSample, same_class_counts: Sequence[int] | np.ndarray | None = None, radius_m: float | None = None
+) -> dict[str, Any]:
     """Success rate, wrong-object rate, distances; optionally grouped by the number of blocks of
     the target's class in the scene (1 = the class alone identifies the target)."""
+
     def summary(sel: np.ndarray) -> dict[str, Any]:
-        return {"samples": int(sel.sum()), "success_rate": float(r.success[sel].mean()),
-                "wrong_object_rate": float(r.wrong_object[sel].mean()),
-                "mean_distance_m": float(r.distance_m[sel].mean())}
+        return {
+            "samples": int(sel.sum()),
+            "success_rate": float(r.success[sel].mean()),
+            "wrong_object_rate": float(r.wrong_object[sel].mean()),
+            "mean_distance_m": float(r.distance_m[sel].mean()),
+        }
 
     if len(r.distance_m) == 0:
         raise ValueError("no samples")

@@ -1,30 +1,31 @@
 """The shared visuomotor model: torchvision's RetinaNet (backbone + FPN P3-P7 + classification and
 regression heads, anchors, box coding, focal loss, NMS) with a Transformer language encoder and
 the visuomotor head, in one forward pass."""
+
 from __future__ import annotations
 
 import os
 import pickle
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
-from typing import Any, Sequence
+from typing import Any, cast
 
 import torch
 import torchvision
 from torch import Tensor, nn
+from torchvision.models.detection._utils import _box_loss
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
-from torchvision.models.detection._utils import _box_loss
 from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead, RetinaNetRegressionHead
 from torchvision.ops import boxes as box_ops
 from torchvision.ops.feature_pyramid_network import LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
+from core.errors import InputError
 from model.config import ModelConfig
 from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
 from model.visuomotor import VisuomotorHead
-from pipeline.common import InputError
 
 RESNETS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
 
@@ -98,14 +99,19 @@ def group_norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(groups, channels)
 
 
-def head_norm_layer(norm: str) -> partial | None:
+def head_norm_layer(norm: str) -> Callable[[int], nn.Module] | None:
     """The norm layer of the detection heads: GroupNorm for norm='group', none otherwise (torchvision's
     RetinaNet v1 heads)."""
     return group_norm if norm == "group" else None
 
 
-def build_backbone(name: str, norm: str = "auto", trainable_layers: int = 5,
-                   pretrained: str | os.PathLike | None = None, out_channels: int = 256) -> BackboneWithFPN:
+def build_backbone(
+    name: str,
+    norm: str = "auto",
+    trainable_layers: int = 5,
+    pretrained: str | os.PathLike | None = None,
+    out_channels: int = 256,
+) -> BackboneWithFPN:
     """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
     (random init). norm 'auto': frozen BN with pretrained weights, trainable BN without;
@@ -131,9 +137,14 @@ def build_backbone(name: str, norm: str = "auto", trainable_layers: int = 5,
                 p.requires_grad_(False)
         c3 = net.layer2[-1].conv1.in_channels
         channels = [c3, 2 * c3, 4 * c3]
-        return BackboneWithFPN(net, {"layer2": "0", "layer3": "1", "layer4": "2"}, channels, out_channels,
-                               extra_blocks=LastLevelP6P7(channels[-1], out_channels),
-                               norm_layer=group_norm if norm == "group" else None)
+        return BackboneWithFPN(
+            net,
+            {"layer2": "0", "layer3": "1", "layer4": "2"},
+            channels,
+            out_channels,
+            extra_blocks=LastLevelP6P7(channels[-1], out_channels),
+            norm_layer=group_norm if norm == "group" else None,
+        )
     if name.startswith("mobilenet") or name == "densenet121":
         if trainable_layers != 5:
             raise ValueError(f"trainable_layers={trainable_layers}: only ResNet backbones can freeze stages")
@@ -146,8 +157,9 @@ def build_backbone(name: str, norm: str = "auto", trainable_layers: int = 5,
         returned = _last_block_per_stride(features, (8, 16, 32))
         return_layers = {k: v[0] for k, v in returned.items()}
         channels = [v[1] for v in returned.values()]
-        return BackboneWithFPN(features, return_layers, channels, out_channels,
-                               extra_blocks=LastLevelP6P7(channels[-1], out_channels))
+        return BackboneWithFPN(
+            features, return_layers, channels, out_channels, extra_blocks=LastLevelP6P7(channels[-1], out_channels)
+        )
     raise ValueError(f"unknown backbone {name!r}")
 
 
@@ -163,13 +175,12 @@ class SmoothL1RegressionHead(RetinaNetRegressionHead):
     """torchvision's regression head with smooth L1 of a chosen beta (keras-retinanet: sigma 3,
     i.e. beta 1/9; torchvision's smooth_l1 fixes beta at 1)."""
 
-    def __init__(self, in_channels: int, num_anchors: int, beta: float = 1.0 / 9.0,
-                 norm_layer: Any = None):
+    def __init__(self, in_channels: int, num_anchors: int, beta: float = 1.0 / 9.0, norm_layer: Any = None):
         super().__init__(in_channels, num_anchors, norm_layer=norm_layer)
         self._loss_type = "smooth_l1"
         self.beta = float(beta)
 
-    def compute_loss(self, targets, head_outputs, anchors, matched_idxs):  # type: ignore[override]
+    def compute_loss(self, targets, head_outputs, anchors, matched_idxs):
         losses = []
         for t, reg, a, m in zip(targets, head_outputs["bbox_regression"], anchors, matched_idxs):
             fg = torch.where(m >= 0)[0]
@@ -182,8 +193,9 @@ def build_head(config: ModelConfig) -> RetinaNetHead:
     """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1."""
     norm_layer = head_norm_layer(config.norm)
     head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer)
-    head.regression_head = SmoothL1RegressionHead(config.fpn_channels, config.anchors_per_location,
-                                                  config.smooth_l1_beta, norm_layer)
+    head.regression_head = SmoothL1RegressionHead(
+        config.fpn_channels, config.anchors_per_location, config.smooth_l1_beta, norm_layer
+    )
     return head
 
 
@@ -212,17 +224,34 @@ class VisuomotorRetinaNet(RetinaNet):
       labels in input-image pixels); joints_pred is None when tokens is None.
     """
 
-    def __init__(self, backbone: nn.Module, num_classes: int, language: LanguageEncoder,
-                 visuomotor: VisuomotorHead, anchor_generator: AnchorGenerator,
-                 head: RetinaNetHead, input_size: tuple[int, int], size_divisible: int = 32,
-                 loss_weights: LossWeights = LossWeights(), class_names: Sequence[str] | None = None,
-                 **kwargs: Any):
+    def __init__(
+        self,
+        backbone: nn.Module,
+        num_classes: int,
+        language: LanguageEncoder,
+        visuomotor: VisuomotorHead | GroundedReachHead,
+        anchor_generator: AnchorGenerator,
+        head: RetinaNetHead,
+        input_size: tuple[int, int],
+        size_divisible: int = 32,
+        loss_weights: LossWeights = LossWeights(),
+        class_names: Sequence[str] | None = None,
+        **kwargs: Any,
+    ):
         w, h = input_size
         # fixed_size: every image is resized to exactly (w, h), so the visuomotor head's dense
         # layer always sees the same number of anchors.
-        super().__init__(backbone, num_classes, min_size=h, max_size=max(w, h),
-                         anchor_generator=anchor_generator, head=head, fixed_size=(w, h),
-                         size_divisible=size_divisible, **kwargs)
+        super().__init__(
+            backbone,
+            num_classes,
+            min_size=h,
+            max_size=max(w, h),
+            anchor_generator=anchor_generator,
+            head=head,
+            fixed_size=(w, h),
+            size_divisible=size_divisible,
+            **kwargs,
+        )
         self.language = language
         self.visuomotor = visuomotor
         self.input_size = (w, h)
@@ -246,8 +275,9 @@ class VisuomotorRetinaNet(RetinaNet):
         matched = []
         for anchors_per_image, t in zip(anchors, targets):
             if t["boxes"].numel() == 0:
-                matched.append(torch.full((anchors_per_image.size(0),), -1, dtype=torch.int64,
-                                          device=anchors_per_image.device))
+                matched.append(
+                    torch.full((anchors_per_image.size(0),), -1, dtype=torch.int64, device=anchors_per_image.device)
+                )
             else:
                 matched.append(self.proposal_matcher(box_ops.box_iou(t["boxes"], anchors_per_image)))
         return matched
@@ -256,9 +286,16 @@ class VisuomotorRetinaNet(RetinaNet):
     def grounded(self) -> bool:
         return isinstance(self.visuomotor, GroundedReachHead)
 
-    def reach(self, features: list[Tensor], anchors: list[Tensor] | None, regression: Tensor | None,
-              tokens: Tensor, token_mask: Tensor, camera: Tensor | None = None,
-              target_boxes: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    def reach(
+        self,
+        features: list[Tensor],
+        anchors: list[Tensor] | None,
+        regression: Tensor | None,
+        tokens: Tensor,
+        token_mask: Tensor,
+        camera: Tensor | None = None,
+        target_boxes: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
         """(normalised joints, grounding logits or None) from the pyramid and the sentence: the
         visuomotor head on its own, so that one image's features serve several sentences."""
         encoding, mask = self.language(tokens, token_mask)
@@ -273,11 +310,18 @@ class VisuomotorRetinaNet(RetinaNet):
             boxes = torch.stack(anchors)
         return self.visuomotor(features, encoding, mask, boxes, camera, target_boxes)
 
-    def forward(self, images: Tensor | list[Tensor], tokens: Tensor | None = None,
-                token_mask: Tensor | None = None, targets: list[dict[str, Tensor]] | None = None,
-                joints: Tensor | None = None, camera: Tensor | None = None,
-                target_boxes: Tensor | None = None, alt_tokens: Tensor | None = None,
-                alt_mask: Tensor | None = None):
+    def forward(
+        self,
+        images: Tensor | list[Tensor],
+        tokens: Tensor | None = None,
+        token_mask: Tensor | None = None,
+        targets: list[dict[str, Tensor]] | None = None,
+        joints: Tensor | None = None,
+        camera: Tensor | None = None,
+        target_boxes: Tensor | None = None,
+        alt_tokens: Tensor | None = None,
+        alt_mask: Tensor | None = None,
+    ):
         """Training: (losses, joints). Eval: (detections, joints) or, with alt_tokens, (detections,
         joints, joints for alt_tokens) from the same image features (the shuffled-sentence control)."""
         w = self.loss_weights
@@ -297,6 +341,7 @@ class VisuomotorRetinaNet(RetinaNet):
                 if (b[:, 2:] <= b[:, :2]).any():
                     raise ValueError(f"targets[{i}]: boxes with non-positive width or height")
         if reach and token_mask is None:
+            assert tokens is not None  # reach needs tokens (checked above in training; its condition in eval)
             token_mask = tokens != 0
         original_sizes = [(int(img.shape[-2]), int(img.shape[-1])) for img in images]
         image_list, targets = self.transform(list(images), targets if self.training else None)
@@ -311,6 +356,7 @@ class VisuomotorRetinaNet(RetinaNet):
             if w.reg > 0:
                 outputs["bbox_regression"] = self.head.regression_head(features)
             if detect:
+                assert anchors is not None  # computed whenever detect
                 matched = self.match(targets, anchors)
                 if w.cls > 0:
                     losses["cls"] = self.head.classification_head.compute_loss(targets, outputs, matched)
@@ -318,29 +364,38 @@ class VisuomotorRetinaNet(RetinaNet):
                     losses["reg"] = self.head.regression_head.compute_loss(targets, outputs, anchors, matched)
             joints_pred = None
             if reach:
-                joints_pred, logits = self.reach(features, anchors, outputs.get("bbox_regression"), tokens,
-                                                 token_mask, camera, target_boxes)
+                assert tokens is not None and token_mask is not None and joints is not None  # checked and set above
+                joints_pred, logits = self.reach(
+                    features, anchors, outputs.get("bbox_regression"), tokens, token_mask, camera, target_boxes
+                )
                 losses["vis"] = self.visuomotor.compute_loss(joints_pred, joints)
                 if logits is not None and w.ground > 0:
-                    losses["ground"] = self.visuomotor.grounding_loss(logits, anchors, target_boxes)
+                    # logits come from the grounded head only, which gets anchors; target_boxes checked above
+                    assert anchors is not None and target_boxes is not None
+                    grounded = cast(GroundedReachHead, self.visuomotor)
+                    losses["ground"] = grounded.grounding_loss(logits, anchors, target_boxes)
                 if self.grounded and target_boxes is not None:
-                    replay = self.visuomotor.replay_loss(target_boxes, camera, joints)
+                    replay = cast(GroundedReachHead, self.visuomotor).replay_loss(target_boxes, camera, joints)
                     if replay is not None:
                         losses["replay"] = replay
             weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis}
-            losses["total"] = sum(weight[k] * v for k, v in losses.items())
+            # a Tensor, not sum()'s start 0: at least one task is on (set_loss_weights)
+            losses["total"] = cast(Tensor, sum(weight[k] * v for k, v in losses.items()))
             return losses, joints_pred
 
         head_outputs = self.head(features)
         joints_pred = joints_alt = None
         if reach:
+            assert tokens is not None and token_mask is not None  # eval: reach means tokens were given
             joints_pred, _ = self.reach(features, anchors, head_outputs["bbox_regression"], tokens, token_mask, camera)
             if alt_tokens is not None:
                 alt_mask = alt_tokens != 0 if alt_mask is None else alt_mask
-                joints_alt, _ = self.reach(features, anchors, head_outputs["bbox_regression"], alt_tokens, alt_mask,
-                                           camera)
+                joints_alt, _ = self.reach(
+                    features, anchors, head_outputs["bbox_regression"], alt_tokens, alt_mask, camera
+                )
         per_level = [x.size(2) * x.size(3) * self.anchor_generator.num_anchors_per_location()[0] for x in features]
         split_outputs = {k: list(v.split(per_level, dim=1)) for k, v in head_outputs.items()}
+        assert anchors is not None  # eval always detects
         split_anchors = [list(a.split(per_level)) for a in anchors]
         detections = self.postprocess_detections(split_outputs, split_anchors, image_list.image_sizes)
         detections = self.transform.postprocess(detections, image_list.image_sizes, original_sizes)
@@ -351,34 +406,68 @@ class VisuomotorRetinaNet(RetinaNet):
 
 def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None) -> VisuomotorRetinaNet:
     """The model of `config`; `pretrained` is an optional torchvision backbone state dict."""
-    backbone = build_backbone(config.backbone, config.norm, config.trainable_layers, pretrained,
-                              config.fpn_channels)
+    backbone = build_backbone(config.backbone, config.norm, config.trainable_layers, pretrained, config.fpn_channels)
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
     a = config.anchors_per_location
     head = build_head(config)
-    language = LanguageEncoder(config.vocab_size, config.max_tokens, config.d_model, config.heads,
-                               config.layers, config.ff_dim, config.dropout)
+    language = LanguageEncoder(
+        config.vocab_size, config.max_tokens, config.d_model, config.heads, config.layers, config.ff_dim, config.dropout
+    )
     visuomotor: nn.Module
     if config.fusion == "grounded":
-        visuomotor = GroundedReachHead(config.fpn_channels, a, config.d_model, config.input_size, config.image_size,
-                                       hidden=config.hidden, joints=config.joints, camera=config.camera,
-                                       square_size=config.square_size, block_size=config.block_size,
-                                       levels=config.levels, teacher_forcing=config.teacher_forcing,
-                                       feature_dim=config.feature_dim, replay=config.replay,
-                                       replay_batch=config.replay_batch,
-                                       norm_layer=head_norm_layer(config.norm))
+        visuomotor = GroundedReachHead(
+            config.fpn_channels,
+            a,
+            config.d_model,
+            config.input_size,
+            config.image_size,
+            hidden=config.hidden,
+            joints=config.joints,
+            camera=config.camera,
+            square_size=config.square_size,
+            block_size=config.block_size,
+            levels=config.levels,
+            teacher_forcing=config.teacher_forcing,
+            feature_dim=config.feature_dim,
+            replay=config.replay,
+            replay_batch=config.replay_batch,
+            norm_layer=head_norm_layer(config.norm),
+        )
     else:
-        visuomotor = VisuomotorHead(config.level_shapes(), config.fpn_channels, a, config.d_model,
-                                    config.max_tokens, config.visual_nodes, config.semantic_nodes,
-                                    config.hidden, config.joints, config.fusion, config.pooled_size,
-                                    camera=config.camera, norm_layer=head_norm_layer(config.norm))
+        visuomotor = VisuomotorHead(
+            config.level_shapes(),
+            config.fpn_channels,
+            a,
+            config.d_model,
+            config.max_tokens,
+            config.visual_nodes,
+            config.semantic_nodes,
+            config.hidden,
+            config.joints,
+            config.fusion,
+            config.pooled_size,
+            camera=config.camera,
+            norm_layer=head_norm_layer(config.norm),
+        )
     return VisuomotorRetinaNet(
-        backbone, config.num_classes, language, visuomotor, anchors, head,
-        input_size=config.input_size, size_divisible=config.size_divisible,
-        loss_weights=LossWeights(config.loss_reg, config.loss_cls, config.loss_vis,
-                                 config.loss_ground if config.fusion == "grounded" else 0.0),
-        class_names=config.class_names, score_thresh=config.score_thresh,
-        nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
+        backbone,
+        config.num_classes,
+        language,
+        visuomotor,
+        anchors,
+        head,
+        input_size=config.input_size,
+        size_divisible=config.size_divisible,
+        loss_weights=LossWeights(
+            config.loss_reg,
+            config.loss_cls,
+            config.loss_vis,
+            config.loss_ground if config.fusion == "grounded" else 0.0,
+        ),
+        class_names=config.class_names,
+        score_thresh=config.score_thresh,
+        nms_thresh=config.nms_thresh,
+        detections_per_img=config.detections_per_img,
         topk_candidates=config.topk_candidates,
     )
 
@@ -389,8 +478,16 @@ def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
     head = build_head(config)
     w, h = config.input_size
-    return RetinaNet(backbone, config.num_classes, min_size=h, max_size=max(w, h), anchor_generator=anchors,
-                     head=head, fixed_size=(w, h), size_divisible=config.size_divisible)
+    return RetinaNet(
+        backbone,
+        config.num_classes,
+        min_size=h,
+        max_size=max(w, h),
+        anchor_generator=anchors,
+        head=head,
+        fixed_size=(w, h),
+        size_divisible=config.size_divisible,
+    )
 
 
 def parameter_count(module: nn.Module) -> int:

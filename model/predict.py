@@ -1,32 +1,28 @@
 """Predict with a trained model: the six joint angles and the detected blocks for one image and
-one sentence, and a picture of them.
+one sentence, and a picture of them (the command line is `python -m tools.predict`).
 
-    python -m model.predict --checkpoint models/ --image img.jpg --text "pick up the red cube"
-    python -m model.predict ... --calibration data/calibration/bg12.json --out prediction.jpg
-
-Prints the angles (rad and deg) and the detections; writes the image with the boxes and the
-predicted target drawn. The predicted target is the detection the predicted grasp reaches: with
-`--calibration` (the photo's board pose, data/calibration/<id>.json) the angles go through
-MuJoCo forward kinematics and the grasp point is projected into the image; the target is the
-detection whose box centre lies nearest to it. Without a calibration the grasp point cannot be
-placed in the image, and the target shown is the best-scoring detection of the colour (and
-shape) the sentence names first (marked as such).
+The predicted target is the detection the predicted grasp reaches: given the photo's calibration
+and a forward-kinematics function, the angles give the grasp point, which is projected into the
+image; the target is the detection whose box centre lies nearest to it. Without them the grasp
+point cannot be placed in the image, and the target shown is the best-scoring detection of the
+colour (and shape) the sentence names first (marked as such).
 """
+
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import re
-import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch
 
-from pipeline.common import InputError
+from core.blocks import COLOUR_WORDS, SHAPE_WORDS
+from core.camera import board_to_camera, project, scale_intrinsics
+from core.errors import InputError
+from core.joints import denormalise
 
 # BGR drawing colours
 _GT = (60, 200, 60)
@@ -38,16 +34,16 @@ _GRASP = (0, 215, 255)
 @dataclass
 class Prediction:
     joint_names: tuple[str, ...]
-    joints_norm: np.ndarray        # (6,) in [0, 1]
+    joints_norm: np.ndarray  # (6,) in [0, 1]
     joints_rad: np.ndarray | None  # None when neither the checkpoint nor the caller knows the limits
-    boxes: np.ndarray              # (N, 4) x1y1x2y2 in the pixels of the image passed in
+    boxes: np.ndarray  # (N, 4) x1y1x2y2 in the pixels of the image passed in
     scores: np.ndarray
     labels: np.ndarray
     class_names: tuple[str, ...]
-    target: int | None = None      # index into the detections
+    target: int | None = None  # index into the detections
     target_reason: str = ""
     grasp_board: np.ndarray | None = None  # (3,) board frame, metres
-    grasp_px: np.ndarray | None = None     # (2,) image pixels
+    grasp_px: np.ndarray | None = None  # (2,) image pixels
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -71,8 +67,10 @@ def load_image(path: str | os.PathLike, notes: list[str] | None = None) -> np.nd
     elif img.dtype != np.uint8:
         raise InputError(path, "image", f"pixel type {img.dtype} (need 8- or 16-bit levels)")
     if img.ndim == 2 or img.shape[2] == 1:
-        notes.append("greyscale: its grey copied to R, G and B (the model was trained on colour "
-                     "images; colours cannot be told apart)")
+        notes.append(
+            "greyscale: its grey copied to R, G and B (the model was trained on colour "
+            "images; colours cannot be told apart)"
+        )
         return cv2.cvtColor(img.reshape(img.shape[:2]), cv2.COLOR_GRAY2RGB)
     if img.shape[2] == 4:
         notes.append("alpha channel dropped")
@@ -82,8 +80,13 @@ def load_image(path: str | os.PathLike, notes: list[str] | None = None) -> np.nd
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def to_input(image_rgb: np.ndarray, input_size: Sequence[int], notes: list[str] | None = None,
-             max_aspect_factor: float = 1.5, min_side_fraction: float = 0.25) -> torch.Tensor:
+def to_input(
+    image_rgb: np.ndarray,
+    input_size: Sequence[int],
+    notes: list[str] | None = None,
+    max_aspect_factor: float = 1.5,
+    min_side_fraction: float = 0.25,
+) -> torch.Tensor:
     """RGB uint8 (H, W, 3) -> FloatTensor [3, h, w] in [0, 1] at the model's input size (area
     resampling, as the shard loader). Refuses (ValueError) an image whose aspect ratio is more
     than `max_aspect_factor` off the input's, or with a side below `min_side_fraction` of it (an
@@ -99,17 +102,23 @@ def to_input(image_rgb: np.ndarray, input_size: Sequence[int], notes: list[str] 
         got, want = iw / ih, w / h
         off = max(got, want) / min(got, want)
         if iw < min_side_fraction * w or ih < min_side_fraction * h:
-            raise ValueError(f"image {iw} x {ih} is too small for the model's {w} x {h} input "
-                             f"(at least {int(np.ceil(min_side_fraction * w))} x "
-                             f"{int(np.ceil(min_side_fraction * h))})")
+            raise ValueError(
+                f"image {iw} x {ih} is too small for the model's {w} x {h} input "
+                f"(at least {int(np.ceil(min_side_fraction * w))} x "
+                f"{int(np.ceil(min_side_fraction * h))})"
+            )
         if off > max_aspect_factor:
-            raise ValueError(f"image {iw} x {ih} (aspect {got:.2f}) is too far from the model's {w} x {h} "
-                             f"(aspect {want:.2f}) to be stretched; crop it to about {want:.2f}:1 first")
+            raise ValueError(
+                f"image {iw} x {ih} (aspect {got:.2f}) is too far from the model's {w} x {h} "
+                f"(aspect {want:.2f}) to be stretched; crop it to about {want:.2f}:1 first"
+            )
         how = "upscaled" if iw < w or ih < h else "resized"
         text = f"{how} from {iw} x {ih} to the model's {w} x {h}"
         if off > 1.02:
-            text += (f", stretched from aspect {got:.2f} to {want:.2f}: blocks look distorted and "
-                     f"the predictions are less reliable (crop to {want:.2f}:1 to avoid it)")
+            text += (
+                f", stretched from aspect {got:.2f} to {want:.2f}: blocks look distorted and "
+                f"the predictions are less reliable (crop to {want:.2f}:1 to avoid it)"
+            )
         if notes is not None:
             notes.append(text)
         image_rgb = cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA)
@@ -126,52 +135,30 @@ def joint_limits_of(model: Any) -> tuple[tuple[str, ...], np.ndarray, np.ndarray
 
 def scaled_camera(calibration: Mapping[str, Any], image_size: Sequence[int]) -> dict[str, np.ndarray]:
     """{K, R, t} of an image of `image_size` (w, h) made by resizing the calibrated, undistorted
-    photo (K scaled per axis as pipeline.ar_render does; R, t board -> OpenCV camera)."""
-    import cv2
-
-    K = np.asarray(calibration["K"], float)
-    src = calibration["image_size"]
-    sx, sy = image_size[0] / src[0], image_size[1] / src[1]
-    K2 = K.copy()
-    K2[0, :] *= sx
-    K2[1, :] *= sy
-    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5  # pixel centres preserved as cv2.resize maps them
-    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    R = cv2.Rodrigues(np.asarray(calibration["rvec"], float).reshape(3, 1))[0]
-    return {"K": K2, "R": R, "t": np.asarray(calibration["tvec"], float).ravel()}
+    photo (R, t board -> OpenCV camera)."""
+    K = scale_intrinsics(np.asarray(calibration["K"], float), calibration["image_size"], image_size)
+    T = board_to_camera(calibration["rvec"], calibration["tvec"])
+    return {"K": K, "R": T[:3, :3], "t": T[:3, 3]}
 
 
-def project_board_points(calibration: Mapping[str, Any], points_board: np.ndarray,
-                         image_size: Sequence[int]) -> np.ndarray:
+def project_board_points(
+    calibration: Mapping[str, Any], points_board: np.ndarray, image_size: Sequence[int]
+) -> np.ndarray:
     """Board-frame points (..., 3) -> pixels (..., 2) of an image of `image_size` (w, h) made by
     resizing the calibrated, undistorted photo."""
-    cam = scaled_camera(calibration, image_size)
-    p = np.asarray(points_board, float) @ cam["R"].T + cam["t"]
-    uv = p @ cam["K"].T
-    return uv[..., :2] / uv[..., 2:3]
-
-
-def read_calibration(path: str | os.PathLike) -> dict[str, Any]:
-    """A data/calibration/<id>.json file, checked for the keys projection needs."""
-    try:
-        c = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(path, "file", f"cannot read calibration JSON: {e}") from e
-    for key in ("K", "rvec", "tvec", "image_size"):
-        if key not in c:
-            raise InputError(path, key, "missing")
-    return c
+    K = scale_intrinsics(np.asarray(calibration["K"], float), calibration["image_size"], image_size)
+    return project(K, board_to_camera(calibration["rvec"], calibration["tvec"]), points_board)
 
 
 def named_class(text: str, class_names: Sequence[str]) -> tuple[str | None, str | None]:
     """(colour, shape) the sentence names first (ETR's synonyms), shape None when unnamed."""
-    from pipeline.etr_language import COLOUR_WORDS, SHAPE_WORDS
-
     low = " " + re.sub(r"[^a-z ]", " ", text.lower()) + " "
-    colour = min(((low.find(f" {w} "), c) for c, ws in COLOUR_WORDS.items() for w in ws if f" {w} " in low),
-                 default=(None, None))[1]
-    shape = min(((low.find(f" {w} "), s) for s, ws in SHAPE_WORDS.items() for w in ws if f" {w} " in low),
-                default=(None, None))[1]
+    colour = min(
+        ((low.find(f" {w} "), c) for c, ws in COLOUR_WORDS.items() for w in ws if f" {w} " in low), default=(None, None)
+    )[1]
+    shape = min(
+        ((low.find(f" {w} "), s) for s, ws in SHAPE_WORDS.items() for w in ws if f" {w} " in low), default=(None, None)
+    )[1]
     return colour, {"cube": "cube", "prism": "pyramid"}.get(shape) if shape else None
 
 
@@ -189,8 +176,11 @@ def pick_target(pred: Prediction, text: str) -> None:
     if colour is None:
         pred.target, pred.target_reason = None, "the sentence names no colour (and no calibration given)"
         return
-    ok = [i for i, k in enumerate(pred.labels)
-          if pred.class_names[k].endswith("_" + colour) and (shape is None or pred.class_names[k].startswith(shape))]
+    ok = [
+        i
+        for i, k in enumerate(pred.labels)
+        if pred.class_names[k].endswith("_" + colour) and (shape is None or pred.class_names[k].startswith(shape))
+    ]
     if not ok:
         pred.target = None
         pred.target_reason = f"no detection of the named {colour} {shape or 'block'} (and no calibration given)"
@@ -200,12 +190,19 @@ def pick_target(pred: Prediction, text: str) -> None:
 
 
 @torch.inference_mode()
-def predict(model: Any, image_rgb: np.ndarray, text: str, score_threshold: float = 0.3,
-            calibration: Mapping[str, Any] | None = None, board: Any = None,
-            device: str | torch.device | None = None) -> Prediction:
+def predict(
+    model: Any,
+    image_rgb: np.ndarray,
+    text: str,
+    score_threshold: float = 0.3,
+    calibration: Mapping[str, Any] | None = None,
+    grasp_point: Callable[[np.ndarray], np.ndarray] | None = None,
+    device: str | torch.device | None = None,
+) -> Prediction:
     """Joints and detections for one RGB image (any size; resized to the model's input) and one
-    sentence; boxes come back in the pixels of `image_rgb`. `calibration` + `board`
-    (pipeline.board.Board) place the predicted grasp point in the image (see the module doc)."""
+    sentence; boxes come back in the pixels of `image_rgb`. `calibration` + `grasp_point` (joint
+    angles in rad -> the grasp site in the board frame, e.g. `datagen.robot.Robot(board).fk_board`)
+    place the predicted grasp point in the image (see the module doc)."""
     from model.checkpoint import encode
     from model.vocab import Tokenizer
 
@@ -234,29 +231,43 @@ def predict(model: Any, image_rgb: np.ndarray, text: str, score_threshold: float
     qn = joints[0].cpu().numpy().astype(float)
     lim = joint_limits_of(model)
     if lim is None:
-        from pipeline import nico_arm
+        from core import nico_arm
 
         lim = (nico_arm.JOINT_NAMES, np.asarray(nico_arm.JOINT_LOWER), np.asarray(nico_arm.JOINT_UPPER))
-        source = "pipeline.nico_arm (the checkpoint records no joint limits)"
+        source = "core.nico_arm (the checkpoint records no joint limits)"
     else:
         source = "checkpoint"
     names, lo, hi = lim
-    pred = Prediction(tuple(names), qn, lo + qn * (hi - lo), boxes, d["scores"][keep].cpu().numpy(),
-                      d["labels"][keep].cpu().numpy(), tuple(model.class_names),
-                      extra={"limits_from": source})
-    if calibration is not None and board is not None:
-        from pipeline.robot import Robot
-
-        pred.grasp_board = Robot(board).fk_board(pred.joints_rad)
+    pred = Prediction(
+        tuple(names),
+        qn,
+        denormalise(qn, lo, hi),
+        boxes,
+        d["scores"][keep].cpu().numpy(),
+        d["labels"][keep].cpu().numpy(),
+        tuple(model.class_names),
+        extra={"limits_from": source},
+    )
+    if calibration is not None and grasp_point is not None:
+        assert pred.joints_rad is not None  # denormalised above
+        pred.grasp_board = grasp_point(pred.joints_rad)
         pred.grasp_px = project_board_points(calibration, pred.grasp_board, (image_rgb.shape[1], image_rgb.shape[0]))
     pick_target(pred, text)
     return pred
 
 
-def draw(image_rgb: np.ndarray, boxes: np.ndarray, labels: Sequence[int], scores: Sequence[float] | None,
-         class_names: Sequence[str], target: int | None = None, grasp_px: np.ndarray | None = None,
-         gt_boxes: np.ndarray | None = None, target_px: np.ndarray | None = None,
-         caption: str | None = None) -> np.ndarray:
+def draw(
+    image_rgb: np.ndarray,
+    boxes: np.ndarray,
+    labels: Sequence[int] | np.ndarray,
+    scores: Sequence[float] | np.ndarray | None,
+    class_names: Sequence[str],
+    target: int | None = None,
+    grasp_px: np.ndarray | None = None,
+    gt_boxes: np.ndarray | None = None,
+    target_px: np.ndarray | None = None,
+    caption: str | None = None,
+) -> np.ndarray:
     """RGB image with ground-truth boxes (green, optional), detections (orange, class and score),
     the predicted target (red, thick), the predicted grasp point (yellow cross) and the true
     target centre (green circle, optional)."""
@@ -266,7 +277,7 @@ def draw(image_rgb: np.ndarray, boxes: np.ndarray, labels: Sequence[int], scores
     scale = max(img.shape[1] / 990.0, 0.4)
     font, fs = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale
     th = max(1, int(round(scale)))
-    for b in ([] if gt_boxes is None else np.asarray(gt_boxes).reshape(-1, 4)):
+    for b in [] if gt_boxes is None else np.asarray(gt_boxes).reshape(-1, 4):
         cv2.rectangle(img, (int(b[0]), int(b[1])), (int(b[2]), int(b[3])), _GT, th)
     for i, (b, k) in enumerate(zip(np.asarray(boxes).reshape(-1, 4), labels)):
         colour = _TARGET if i == target else _DET
@@ -276,8 +287,14 @@ def draw(image_rgb: np.ndarray, boxes: np.ndarray, labels: Sequence[int], scores
     if target_px is not None and np.all(np.isfinite(target_px)):
         cv2.circle(img, (int(round(target_px[0])), int(round(target_px[1]))), int(7 * scale) + 2, _GT, 2 * th)
     if grasp_px is not None and np.all(np.isfinite(grasp_px)):
-        cv2.drawMarker(img, (int(round(grasp_px[0])), int(round(grasp_px[1]))), _GRASP, cv2.MARKER_CROSS,
-                       int(18 * scale) + 4, 2 * th)
+        cv2.drawMarker(
+            img,
+            (int(round(grasp_px[0])), int(round(grasp_px[1]))),
+            _GRASP,
+            cv2.MARKER_CROSS,
+            int(18 * scale) + 4,
+            2 * th,
+        )
     if caption:
         cv2.putText(img, caption, (6, img.shape[0] - 8), font, fs * 1.1, (255, 255, 255), 3 * th, cv2.LINE_AA)
         cv2.putText(img, caption, (6, img.shape[0] - 8), font, fs * 1.1, (20, 20, 20), th, cv2.LINE_AA)
@@ -287,80 +304,22 @@ def draw(image_rgb: np.ndarray, boxes: np.ndarray, labels: Sequence[int], scores
 def format_prediction(pred: Prediction) -> str:
     """The printed report: angles (rad, deg), detections, target."""
     lines = ["joint angles:"]
-    deg = pred.joints_deg
+    deg = cast(np.ndarray, pred.joints_deg)  # None only with joints_rad, where it is not read
     for k, name in enumerate(pred.joint_names):
         rad = "" if pred.joints_rad is None else f"{pred.joints_rad[k]:+.4f} rad  {deg[k]:+8.2f} deg  "
         lines.append(f"  {name:<13} {rad}(normalised {pred.joints_norm[k]:.4f})")
     lines.append(f"detections ({len(pred.boxes)}):")
     for i, (b, s, k) in enumerate(zip(pred.boxes, pred.scores, pred.labels)):
         mark = "  <- predicted target" if i == pred.target else ""
-        lines.append(f"  {pred.class_names[int(k)]:<16} score {s:.3f}  box [{b[0]:.1f}, {b[1]:.1f}, {b[2]:.1f}, {b[3]:.1f}]{mark}")
+        lines.append(
+            f"  {pred.class_names[int(k)]:<16} score {s:.3f}  "
+            f"box [{b[0]:.1f}, {b[1]:.1f}, {b[2]:.1f}, {b[3]:.1f}]{mark}"
+        )
     if pred.grasp_board is not None:
         g = pred.grasp_board
-        lines.append(f"grasp point (board frame): [{g[0]:.4f}, {g[1]:.4f}, {g[2]:.4f}] m; "
-                     f"image [{pred.grasp_px[0]:.1f}, {pred.grasp_px[1]:.1f}] px")
+        px = cast(np.ndarray, pred.grasp_px)  # set together with grasp_board
+        lines.append(
+            f"grasp point (board frame): [{g[0]:.4f}, {g[1]:.4f}, {g[2]:.4f}] m; image [{px[0]:.1f}, {px[1]:.1f}] px"
+        )
     lines.append(f"target: {pred.target_reason}")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.predict", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True, help="models/ folder or a model.pt file")
-    ap.add_argument("--image", required=True)
-    ap.add_argument("--text", required=True, help="the sentence naming the target block")
-    ap.add_argument("--out", help="output image (default: <image>.prediction.jpg beside the image)")
-    ap.add_argument("--score", type=float, default=0.3, help="detections below this score are not shown")
-    ap.add_argument("--calibration", help="data/calibration/<id>.json of the image's photo: places the grasp point")
-    ap.add_argument("--params", default="params.yaml", help="backgrounds.board (board placement) with --calibration")
-    ap.add_argument("--device", default="cpu")
-    a = ap.parse_args(argv)
-    import cv2
-
-    from model.checkpoint import load
-
-    notes: list[str] = []
-    try:
-        model = load(a.checkpoint, a.device)
-        image = load_image(a.image, notes)
-        to_input(image, model.config.input_size, notes)  # refuses what it cannot use; says what it does
-        for note in notes:
-            print(f"note: {a.image}: {note}", file=sys.stderr)
-        from model.vocab import Tokenizer
-
-        words = Tokenizer.split(a.text)
-        unknown = [w for w in words if w not in model.tokenizer.stoi]
-        if words and 2 * len(unknown) > len(words):  # the model would read little but <unk> tokens
-            shown = ", ".join(repr(w) for w in list(dict.fromkeys(unknown))[:8])
-            print(f"warning: {len(unknown)} of {len(words)} words are not in the model's vocabulary "
-                  f"({shown}{', ...' if len(set(unknown)) > 8 else ''}): the sentence can hardly name a "
-                  f"block (the vocabulary holds the {len(model.tokenizer) - 2} words of the training "
-                  f"sentences)", file=sys.stderr)
-        calib = board = None
-        if a.calibration:
-            from pipeline.board import Board
-            from pipeline.params import backgrounds as backgrounds_params, load_params
-
-            calib = read_calibration(a.calibration)
-            board = Board.from_params(load_params(backgrounds_params.SECTION, path=a.params)["backgrounds"]["board"])
-        pred = predict(model, image, a.text, a.score, calib, board, a.device)
-    except (InputError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(format_prediction(pred))
-    out = Path(a.out) if a.out else Path(a.image).with_suffix(".prediction.jpg")
-    pic = draw(image, pred.boxes, pred.labels, pred.scores, pred.class_names, pred.target, pred.grasp_px,
-               caption=a.text)
-    from pipeline.common import atomic_path
-
-    with atomic_path(out) as tmp:
-        ok, buf = cv2.imencode(out.suffix or ".jpg", cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
-        if not ok:
-            print(f"error: cannot encode {out}", file=sys.stderr)
-            return 2
-        tmp.write_bytes(buf.tobytes())
-    print(f"wrote {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,10 @@
 """The visuomotor head: visual nodes over the pyramid + semantic nodes over the sentence ->
 two dense layers of 900 sigmoid units -> 6 sigmoid joints (normalised to [0, 1]); MSE loss."""
+
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -22,24 +26,37 @@ class VisuomotorHead(nn.Module):
     dense layer's width no longer grows with the image (the cheaper option).
     """
 
-    def __init__(self, level_shapes: list[tuple[int, int]], in_channels: int, num_anchors: int,
-                 d_model: int, max_tokens: int, visual_nodes: int = 4, semantic_nodes: int = 4,
-                 hidden: tuple[int, ...] = (900, 900), joints: int = 6, fusion: str = "paper",
-                 pooled_size: tuple[int, int] = (9, 16), camera: bool = False,
-                 norm_layer: nn.Module | None = None):
+    camera_scale: Tensor  # a buffer (register_buffer in __init__)
+
+    def __init__(
+        self,
+        level_shapes: list[tuple[int, int]],
+        in_channels: int,
+        num_anchors: int,
+        d_model: int,
+        max_tokens: int,
+        visual_nodes: int = 4,
+        semantic_nodes: int = 4,
+        hidden: tuple[int, ...] = (900, 900),
+        joints: int = 6,
+        fusion: str = "paper",
+        pooled_size: tuple[int, int] = (9, 16),
+        camera: bool = False,
+        norm_layer: Callable[..., nn.Module] | None = None,
+    ):
         super().__init__()
         if fusion not in ("paper", "pooled"):
             raise ValueError(f"fusion={fusion!r}: expected 'paper' or 'pooled'")
         self.fusion = fusion
         if fusion == "pooled":
             level_shapes = [(min(h, pooled_size[0]), min(w, pooled_size[1])) for h, w in level_shapes]
-        self.level_shapes = [tuple(s) for s in level_shapes]
+        self.level_shapes = cast("list[tuple[int, int]]", [tuple(s) for s in level_shapes])
         # "A conv subnet like the regression subnet": torchvision's, with visual_nodes outputs.
         self.visual = RetinaNetRegressionHead(in_channels, num_anchors, norm_layer=norm_layer)
         if visual_nodes != 4:
             out = nn.Conv2d(in_channels, num_anchors * visual_nodes, 3, padding=1)
             nn.init.normal_(out.weight, std=0.01)
-            nn.init.zeros_(out.bias)
+            nn.init.zeros_(cast(Tensor, out.bias))  # Conv2d's default bias=True
             self.visual.bbox_reg = out
         self.visual_nodes = visual_nodes
         self.semantic = nn.Linear(d_model, semantic_nodes)
@@ -62,8 +79,10 @@ class VisuomotorHead(nn.Module):
             features = [F.adaptive_avg_pool2d(f, s) for f, s in zip(features, self.level_shapes)]
         shapes = [tuple(f.shape[-2:]) for f in features]
         if shapes != self.level_shapes:
-            raise ValueError(f"pyramid levels {shapes} differ from the model's {self.level_shapes}: "
-                             "images must have the configured input size")
+            raise ValueError(
+                f"pyramid levels {shapes} differ from the model's {self.level_shapes}: "
+                "images must have the configured input size"
+            )
         if self.visual_nodes == 4:
             nodes = self.visual(features)  # [B, sum(HWA), 4], torchvision's layout
         else:
@@ -75,8 +94,7 @@ class VisuomotorHead(nn.Module):
         b, _, h, w = x.shape
         return x.view(b, -1, self.visual_nodes, h, w).permute(0, 3, 4, 1, 2).reshape(b, -1, self.visual_nodes)
 
-    def forward(self, features: list[Tensor], encoding: Tensor, mask: Tensor,
-                camera: Tensor | None = None) -> Tensor:
+    def forward(self, features: list[Tensor], encoding: Tensor, mask: Tensor, camera: Tensor | None = None) -> Tensor:
         """Normalised joints [B, joints] in (0, 1) from the pyramid and the sentence encoding
         (and the camera, for camera=True)."""
         semantic = self.semantic(encoding) * mask[..., None]  # padding contributes nothing

@@ -1,13 +1,15 @@
 """Word-level tokenizer for the command sentences: vocabulary built from the train split."""
+
 from __future__ import annotations
 
 import json
 import os
 from collections import Counter
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
-from pipeline.common import InputError, write_text
+from core.errors import InputError
+from core.files import write_text
 
 PAD = "<pad>"
 UNK = "<unk>"
@@ -33,12 +35,14 @@ class Tokenizer:
         return sentence.lower().split()
 
     @classmethod
-    def build(cls, sentences: Iterable[str], min_count: int = 1) -> "Tokenizer":
+    def build(cls, sentences: Iterable[str], min_count: int = 1) -> Tokenizer:
         """A vocabulary of the words occurring >= min_count times, most frequent first (ties by word)."""
         counts: Counter[str] = Counter()
         for s in sentences:
             counts.update(cls.split(s))
-        words = sorted((w for w, c in counts.items() if c >= min_count and w not in (PAD, UNK)), key=lambda w: (-counts[w], w))
+        words = sorted(
+            (w for w, c in counts.items() if c >= min_count and w not in (PAD, UNK)), key=lambda w: (-counts[w], w)
+        )
         return cls(words)
 
     def encode(self, sentence: str) -> list[int]:
@@ -71,7 +75,7 @@ class Tokenizer:
         write_text(path, json.dumps({"pad": PAD, "unk": UNK, "itos": self.itos}, indent=1) + "\n")
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Tokenizer":
+    def load(cls, path: str | os.PathLike) -> Tokenizer:
         """Read a vocabulary written by save()."""
         path = Path(path)
         try:

@@ -1,6 +1,6 @@
 """Stage `backgrounds`: the 15 background photos (1920 x 1080) of a checkerboard sheet on a table.
 
-`backgrounds.source: synthetic` (default) renders them (pipeline/scenery.py) together with
+`backgrounds.source: synthetic` (default) renders them (datagen/scenery/) together with
 `backgrounds.calibration_views` dedicated checkerboard views taken by the same simulated camera,
 and writes the ground truth apart (data/backgrounds/truth/, for tests and benchmarks only).
 
@@ -15,20 +15,26 @@ Outputs: data/backgrounds/<id>.png, data/backgrounds/views/*.png + views.json (t
 data/backgrounds/manifest.json, data/backgrounds/sources.json (id -> the file it came from, or
 "synthetic": `calibrate` names the user's file in its messages).
 """
+
 from __future__ import annotations
 
 import argparse
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.board import Board
-from pipeline.common import stage_main, InputError, Stopwatch, get_logger, write_bytes, write_json
-from pipeline.params import backgrounds as backgrounds_params, load_params
+from core.board import Board
+from core.cli import stage_main
+from core.errors import InputError
+from core.files import write_bytes, write_json
+from core.log import Stopwatch, get_logger
+from pipeline.params import backgrounds as backgrounds_params
+from pipeline.params import load_params
 
 OUT = Path("data/backgrounds")
 PHOTO_SIZE = (1920, 1080)
@@ -111,7 +117,7 @@ def write_sources(out: Path, sources: dict[str, str]) -> None:
 
 def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
     """Render the photos, the calibration views and their ground truth into `out`."""
-    from pipeline import scenery as sc  # pyrender/EGL only when rendering
+    from datagen import scenery as sc  # pyrender/EGL only when rendering
 
     bg = params["backgrounds"]
     seed = int(params["seed"])
@@ -126,13 +132,21 @@ def synthesize(params: dict[str, Any], out: Path) -> dict[str, Any]:
         if unknown:
             raise InputError("params.yaml", f"backgrounds.{key}", f"ids not in backgrounds.ids: {unknown}")
     renderer = sc.PhotoRenderer(cam, int(bg["supersample"]))
-    log.info("camera fx=%.1f fy=%.1f cx=%.1f cy=%.1f dist=%s; pinhole render %s",
-             cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], cam.dist.tolist(), renderer.render_size)
+    log.info(
+        "camera fx=%.1f fy=%.1f cx=%.1f cy=%.1f dist=%s; pinhole render %s",
+        cam.K[0, 0],
+        cam.K[1, 1],
+        cam.K[0, 2],
+        cam.K[1, 2],
+        cam.dist.tolist(),
+        renderer.render_size,
+    )
     kinds = {}
     try:
         for index, bg_id in enumerate(tqdm(ids, desc="render backgrounds")):
-            photo, truth = sc.render_background(renderer, board, sensor, seed, bg_id, index,
-                                                val=bg_id in val, distractors=bg_id in distract)
+            photo, truth = sc.render_background(
+                renderer, board, sensor, seed, bg_id, index, val=bg_id in val, distractors=bg_id in distract
+            )
             write_bytes(out / f"{bg_id}.png", encode_png(photo[:, :, ::-1]))
             write_json(out / "truth" / f"{bg_id}.json", truth)
             kinds[bg_id] = {"table": truth["kind"], "split": truth["split"], "distractors": truth["distractors"]}
@@ -166,8 +180,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     else:
         manifest = import_photos(Path(source), list(bg["ids"]), OUT)
     write_json(OUT / "manifest.json", manifest)
-    log.info("wrote %d photos and %d calibration views to %s/ in %.1f s",
-             len(manifest["ids"]), manifest["views"], OUT, clock.seconds)
+    log.info(
+        "wrote %d photos and %d calibration views to %s/ in %.1f s",
+        len(manifest["ids"]),
+        manifest["views"],
+        OUT,
+        clock.seconds,
+    )
 
 
 if __name__ == "__main__":

@@ -15,24 +15,31 @@ one place every instance reads the same way:
 Per photo: corners detected in the photo, undistorted with (K, dist); the photo is undistorted
 with cv2.undistort(img, K, dist) and no new camera matrix, so data/calibration/<id>.png is an
 ideal pinhole image with intrinsics K; rvec/tvec come from PnP-RANSAC on the undistorted corners
-(dist = 0) and hold for that image. Corner ordering: see pipeline/calibration.py.
+(dist = 0) and hold for that image. Corner ordering: see datagen/calibration/.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import calibration as cal
-from pipeline.board import Board
-from pipeline.common import (stage_main, InputError, Stopwatch, get_logger, remove_stale_temps, write_bytes, write_json)
-from pipeline.params.reader import ParamsError
-from pipeline.params import backgrounds as backgrounds_params, calibrate as calibrate_params, load_params
+from core.board import Board
+from core.cli import stage_main
+from core.errors import InputError
+from core.files import remove_stale_temps, write_bytes, write_json
+from core.log import Stopwatch, get_logger
+from core.params import ParamsError
+from datagen import calibration as cal
+from pipeline.params import backgrounds as backgrounds_params
+from pipeline.params import calibrate as calibrate_params
+from pipeline.params import load_params
 
 BACKGROUNDS = Path("data/backgrounds")
 OUT = Path("data/calibration")
@@ -66,8 +73,10 @@ def shared_intrinsics(cfg: dict[str, Any], board: Board, image_size: tuple[int, 
     if mode == "known":
         known = cfg["known"]
         if known is None:
-            raise ParamsError("calibrate.known", "null: expected {K: 3 x 3, dist: [k1, k2, p1, p2, k3]} "
-                              "with calibrate.intrinsics: known")
+            raise ParamsError(
+                "calibrate.known",
+                "null: expected {K: 3 x 3, dist: [k1, k2, p1, p2, k3]} with calibrate.intrinsics: known",
+            )
         K = np.asarray(known["K"], float).reshape(3, 3)
         dist = np.asarray(known["dist"], float).ravel()
         log.info("intrinsics: known, from params.yaml calibrate.known")
@@ -79,14 +88,25 @@ def shared_intrinsics(cfg: dict[str, Any], board: Board, image_size: tuple[int, 
     views = [(e["file"], read_image(listing.parent / e["file"])) for e in entries]
     for name, img in views:
         if img.shape[1::-1] != image_size:
-            raise InputError(listing.parent / name, "image size",
-                             f"{img.shape[1]} x {img.shape[0]} differs from the photos' {image_size}")
+            raise InputError(
+                listing.parent / name,
+                "image size",
+                f"{img.shape[1]} x {img.shape[0]} differs from the photos' {image_size}",
+            )
     try:
         intr = cal.calibrate_intrinsics(views, board, int(cfg["min_views"]))
     except ValueError as e:
         raise InputError(listing, "calibration views", str(e)) from e
-    log.info("intrinsics: calibrateCamera over %d views of %s: rms %.3f px, fx %.2f fy %.2f cx %.2f cy %.2f",
-             len(intr.views_used), listing.parent, intr.rms_px, intr.K[0, 0], intr.K[1, 1], intr.K[0, 2], intr.K[1, 2])
+    log.info(
+        "intrinsics: calibrateCamera over %d views of %s: rms %.3f px, fx %.2f fy %.2f cx %.2f cy %.2f",
+        len(intr.views_used),
+        listing.parent,
+        intr.rms_px,
+        intr.K[0, 0],
+        intr.K[1, 1],
+        intr.K[0, 2],
+        intr.K[1, 2],
+    )
     for name, why in intr.views_skipped.items():
         log.warning("skipped view %s: %s", name, why)
     return intr
@@ -99,30 +119,55 @@ def calibrate_one(bg_id: str, intr: cal.Intrinsics, board: Board, cfg: dict[str,
     pnp = cfg["pnp"]
     try:
         record, und, orient = cal.calibrate_photo(
-            img, intr.K, intr.dist, board, threshold_px=float(pnp["reproj_threshold_px"]),
-            confidence=float(pnp["confidence"]), iterations=int(pnp["iterations"]))
+            img,
+            intr.K,
+            intr.dist,
+            board,
+            threshold_px=float(pnp["reproj_threshold_px"]),
+            confidence=float(pnp["confidence"]),
+            iterations=int(pnp["iterations"]),
+        )
     except cal.BoardNotFound as e:
-        raise InputError(path, f"checkerboard {board.pattern_size[0]}x{board.pattern_size[1]} inner corners",
-                         f"not found; tried: {'; '.join(e.tried)}") from e
+        raise InputError(
+            path,
+            f"checkerboard {board.pattern_size[0]}x{board.pattern_size[1]} inner corners",
+            f"not found; tried: {'; '.join(e.tried)}",
+        ) from e
     except ValueError as e:
         raise InputError(path, "board pose", str(e)) from e
     max_rmse = float(cfg["max_rmse_px"])
     if record["reproj_rmse_px"] > max_rmse:
-        raise InputError(path, "board pose", f"reprojection RMSE {record['reproj_rmse_px']:.3f} px exceeds "
-                         f"calibrate.max_rmse_px = {max_rmse}")
+        raise InputError(
+            path,
+            "board pose",
+            f"reprojection RMSE {record['reproj_rmse_px']:.3f} px exceeds calibrate.max_rmse_px = {max_rmse}",
+        )
     if orient.ambiguous:
         log.warning("%s: camera nearly above the board centre line; the 180-degree orientation is uncertain", bg_id)
-    record.update({
-        "intrinsics_source": cfg["intrinsics"],
-        "intrinsics_rms_px": intr.rms_px, "views_used": intr.views_used, "views_skipped": intr.views_skipped,
-        "orientation_rejected": orient.rejected, "undistorted_image": f"{bg_id}.png",
-    })
+    record.update(
+        {
+            "intrinsics_source": cfg["intrinsics"],
+            "intrinsics_rms_px": intr.rms_px,
+            "views_used": intr.views_used,
+            "views_skipped": intr.views_skipped,
+            "orientation_rejected": orient.rejected,
+            "undistorted_image": f"{bg_id}.png",
+        }
+    )
     ok, buf = cv2.imencode(".png", und, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     write_bytes(OUT / f"{bg_id}.png", buf.tobytes())
     write_json(OUT / f"{bg_id}.json", record)
-    log.info("%s: %s, %d/%d inliers, RMSE %.3f px, lines straight to %.2f px, camera at %s (board frame) -> %s",
-             bg_id, record["detector"], record["inliers"], record["n_corners"], record["reproj_rmse_px"],
-             record["line_straightness_px"], np.round(record["camera_in_board"], 3).tolist(), OUT / f"{bg_id}.json")
+    log.info(
+        "%s: %s, %d/%d inliers, RMSE %.3f px, lines straight to %.2f px, camera at %s (board frame) -> %s",
+        bg_id,
+        record["detector"],
+        record["inliers"],
+        record["n_corners"],
+        record["reproj_rmse_px"],
+        record["line_straightness_px"],
+        np.round(record["camera_in_board"], 3).tolist(),
+        OUT / f"{bg_id}.json",
+    )
     return record
 
 
@@ -132,7 +177,9 @@ def write_contact_sheet(path: Path, ids: Sequence[str], val: set[str], board: Bo
     for bg_id in ids:
         rec = json.loads((OUT / f"{bg_id}.json").read_text())
         und = read_image(OUT / f"{bg_id}.png")
-        label = f"{bg_id} {'val' if bg_id in val else 'train'}  rmse {rec['reproj_rmse_px']:.2f}px  {rec['orientation']}"
+        label = (
+            f"{bg_id} {'val' if bg_id in val else 'train'}  rmse {rec['reproj_rmse_px']:.2f}px  {rec['orientation']}"
+        )
         tiles.append(cal.draw_check(und, rec, board, label))
     ok, buf = cv2.imencode(".png", cal.contact_sheet(tiles, tile_w=480), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     write_bytes(path, buf.tobytes())

@@ -10,69 +10,34 @@ Columns: sample_id, image (JPEG bytes, 990 x 540), boxes (per block, in block or
 classes, block_ids, visible (visible fraction of the unoccluded silhouette, 0 when hidden),
 present (False = fully occluded or outside the image: no box), target_block_id.
 """
+
 from __future__ import annotations
 
 import argparse
-import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import cv2
 import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 
-from pipeline import ar_render
-from pipeline.common import stage_main, InputError, Stopwatch, atomic_path, get_logger, remove_stale_temps
-from pipeline.params import backgrounds as backgrounds_params, render as render_params, load_params
+from core.cli import stage_main
+from core.errors import InputError
+from core.files import remove_stale_temps
+from core.log import Stopwatch, get_logger
+from core.renders import write_renders
+from core.tables import LAYOUTS_FILE, SAMPLES_FILE, read_samples, read_table
+from datagen import render as ar_render
+from pipeline.params import backgrounds as backgrounds_params
+from pipeline.params import load_params
+from pipeline.params import render as render_params
 
-SAMPLES = Path("data/etr/samples.parquet")
-LAYOUTS = Path("data/etr/layouts.parquet")
+SAMPLES = SAMPLES_FILE
+LAYOUTS = LAYOUTS_FILE
 CALIBRATION = Path("data/calibration")
 OUT_DIR = Path("data/renders")
 SHEET = Path("reports/renders.png")
-ROW_GROUP = 64
-
-SCHEMA = pa.schema(
-    [
-        ("sample_id", pa.string()),
-        ("image", pa.binary()),
-        ("boxes", pa.list_(pa.list_(pa.float64()))),
-        ("classes", pa.list_(pa.string())),
-        ("block_ids", pa.list_(pa.int64())),
-        ("visible", pa.list_(pa.float64())),
-        ("present", pa.list_(pa.bool_())),
-        ("target_block_id", pa.int64()),
-    ],
-    metadata={"render": json.dumps({
-        "image_size": list(ar_render.OUTPUT_SIZE),
-        "image_format": "jpeg",
-        "boxes": "[x1, y1, x2, y2] pixel-edge coordinates of the visible part in the output image "
-                 "(x2, y2 exclusive); null where present is false",
-        "order": "per-block lists follow block_id order of the layout",
-    })},
-)
-
 log = get_logger("render")
-
-
-def write_rows(path: Path, rows: Iterable[dict[str, Any]]) -> int:
-    """Stream rows into `path` atomically (row groups of ROW_GROUP); returns the row count."""
-    count = 0
-    with atomic_path(path) as tmp:
-        with pq.ParquetWriter(tmp, SCHEMA, compression={"image": "NONE"} | {
-                c: "SNAPPY" for c in SCHEMA.names if c != "image"}) as writer:
-            batch: list[dict[str, Any]] = []
-            for row in rows:
-                batch.append(row)
-                if len(batch) == ROW_GROUP:
-                    writer.write_table(pa.Table.from_pylist(batch, schema=SCHEMA))
-                    count += len(batch)
-                    batch = []
-            if batch or count == 0:
-                writer.write_table(pa.Table.from_pylist(batch, schema=SCHEMA))
-                count += len(batch)
-    return count
 
 
 def read_photo(path: Path) -> Any:
@@ -82,17 +47,24 @@ def read_photo(path: Path) -> Any:
     return photo
 
 
-def render_background(bg: str, specs: Sequence[ar_render.SampleSpec], cfg: ar_render.RenderConfig,
-                      seed: int, calibration_dir: Path = CALIBRATION, out_dir: Path = OUT_DIR) -> int:
+def render_background(
+    bg: str,
+    specs: Sequence[ar_render.SampleSpec],
+    cfg: ar_render.RenderConfig,
+    seed: int,
+    calibration_dir: Path = CALIBRATION,
+    out_dir: Path = OUT_DIR,
+) -> int:
     """Render one background's samples into out_dir/<bg>.parquet; returns the row count."""
     photo = read_photo(calibration_dir / f"{bg}.png")
     calib = ar_render.read_calibration(calibration_dir / f"{bg}.json", photo.shape)
     rows = ar_render.render_samples(cfg, seed, photo, calib, specs, progress=f"render {bg}")
-    return write_rows(out_dir / f"{bg}.parquet", rows)
+    return write_renders(out_dir / f"{bg}.parquet", rows)
 
 
-def write_sheet(samples: pd.DataFrame, blocks: dict, cfg: ar_render.RenderConfig, seed: int,
-                backgrounds: Sequence[str]) -> None:
+def write_sheet(
+    samples: pd.DataFrame, blocks: dict, cfg: ar_render.RenderConfig, seed: int, backgrounds: Sequence[str]
+) -> None:
     """reports/renders.png: clean + noisy samples of a few backgrounds, rendered exactly as the
     stage renders them (rows depend only on seed, sample id and inputs)."""
     have = [b for b in backgrounds if (CALIBRATION / f"{b}.json").exists()]
@@ -111,8 +83,11 @@ def write_sheet(samples: pd.DataFrame, blocks: dict, cfg: ar_render.RenderConfig
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--background", action="append", help="background id (repeatable); default all")
-    ap.add_argument("--sheet", action="store_true",
-                    help="only write reports/renders.png (clean and noisy samples of the backgrounds)")
+    ap.add_argument(
+        "--sheet",
+        action="store_true",
+        help="only write reports/renders.png (clean and noisy samples of the backgrounds)",
+    )
     args = ap.parse_args(argv)
     clock = Stopwatch()
     params = load_params(backgrounds_params.SECTION, render_params.SECTION)
@@ -124,10 +99,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     if unknown:
         raise InputError("params.yaml", "backgrounds.ids", f"{unknown} are not listed")
 
-    samples = pd.read_parquet(SAMPLES)
-    layouts = pd.read_parquet(LAYOUTS)
-    log.info(f"read {SAMPLES} ({len(samples)} samples), {LAYOUTS} "
-             f"({layouts['layout_id'].nunique()} layouts, {len(layouts)} blocks)")
+    samples = read_samples(SAMPLES)
+    layouts = read_table(LAYOUTS)
+    log.info(
+        f"read {SAMPLES} ({len(samples)} samples), {LAYOUTS} "
+        f"({layouts['layout_id'].nunique()} layouts, {len(layouts)} blocks)"
+    )
     blocks = ar_render.layout_blocks(layouts, cfg.board, str(LAYOUTS))
     stray = sorted(set(samples["background_id"]) - set(ids))
     if stray:
@@ -148,10 +125,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         if n == 0:
             log.info(f"{bg}: no samples (subset); wrote an empty {OUT_DIR / bg}.parquet")
         else:
-            log.info(f"{bg}: wrote {n} samples to {OUT_DIR / bg}.parquet in {t.seconds:.1f} s "
-                     f"({1000 * t.seconds / n:.1f} ms/sample, {min(n_workers, n)} workers)")
-    log.info(f"done: {len(wanted)} background(s), skipped {len(ids) - len(wanted)} "
-             f"(not asked for), {clock.seconds:.1f} s")
+            log.info(
+                f"{bg}: wrote {n} samples to {OUT_DIR / bg}.parquet in {t.seconds:.1f} s "
+                f"({1000 * t.seconds / n:.1f} ms/sample, {min(n_workers, n)} workers)"
+            )
+    log.info(
+        f"done: {len(wanted)} background(s), skipped {len(ids) - len(wanted)} (not asked for), {clock.seconds:.1f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,15 @@
 """Fixtures shared by several test modules."""
+
 from __future__ import annotations
 
 import pytest
+
+# torchvision (which loads triton's LLVM) and MuJoCo's EGL backend before any test makes a pyrender
+# EGL context (Mesa's llvmpipe, another LLVM): imported into a process that has one (a render test
+# before a model or robot test), they crash it with a segmentation fault.
+import torchvision  # noqa: F401,E402  isort: skip
+
+import datagen.robot  # noqa: F401,E402  isort: skip
 
 
 @pytest.fixture

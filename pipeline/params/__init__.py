@@ -1,16 +1,18 @@
 """params.yaml, read through one strict reader: `load_params(*sections)` checks the top-level keys
 and the sections a stage reads (each section's schema is the module of its name here) and returns
 them; any bad key stops the stage with a `ParamsError` naming it, before any work is done."""
+
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
-from pipeline.common import PARAMS_FILE
-from pipeline.params.reader import Int, ParamsError, Spec, check_params, read_yaml, unknown_top_keys
+from core.files import PARAMS_FILE
+from core.params import Int, ParamsError, Spec, check_params, read_yaml, unknown_top_keys
 
 TOP: dict[str, Spec] = {
-    "seed": Int(lo=0),    # all randomness flows from it and the sample ids
+    "seed": Int(lo=0),  # all randomness flows from it and the sample ids
     "subset": Int(lo=0),  # the first N samples of the canonical order; 0 = all
 }
 SECTION_NAMES = ("etr", "backgrounds", "calibrate", "render", "ik", "shards", "train", "evaluate")

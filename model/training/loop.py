@@ -1,0 +1,292 @@
+"""The training loop: steps, logging (dvclive), checkpoints and resuming."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from core.errors import InputError
+from core.files import write_json
+from core.log import Stopwatch, get_logger
+from core.rng import rng_for
+from model.checkpoint import model_record, save_record, unwrap
+from model.config import ModelConfig
+from model.network import build_model, parameter_count
+from model.training.batches import Batches, to_device
+from model.training.distributed import Dist, all_mean, pick_device
+from model.training.optim import make_optimizer, make_scheduler, warmup_factor
+from model.training.params import TrainParams
+from model.training.state import STATE_FILE, read_state, save_state
+from model.vocab import Tokenizer
+
+STAGE = "train"
+
+
+LOSS_KEYS = ("reg", "cls", "vis", "ground", "replay", "total")
+
+
+def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.PathLike) -> Tokenizer:
+    """The vocabulary of the training sentences; a sentence longer than the model's
+    max_tokens is an error (it would otherwise be cut silently)."""
+    if not sentences:
+        raise InputError(source, "sentences", "the training split has none")
+    tok = Tokenizer.build(sentences)
+    longest = max(sentences, key=lambda s: len(Tokenizer.split(s)))
+    if len(Tokenizer.split(longest)) > max_tokens:
+        raise InputError(
+            source,
+            "sentence",
+            f"{longest!r} has {len(Tokenizer.split(longest))} words; "
+            f"raise train.language.max_tokens (now {max_tokens})",
+        )
+    return tok
+
+
+def fingerprint(config: ModelConfig, tp: TrainParams, data_id: str, world: int) -> str:
+    """What a resume state must match: everything that shapes the run except its length and
+    its bookkeeping (so raising `iterations` continues a finished run)."""
+    run = {
+        k: v
+        for k, v in asdict(tp).items()
+        if k not in ("iterations", "checkpoint_every", "log_every", "workers", "worker_start")
+    }
+    text = json.dumps(
+        {"model": config.to_dict(), "train": run, "data": data_id, "world": world}, sort_keys=True, default=list
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def truncate_dvclive(live_dir: Path, after_step: int) -> None:
+    """Drop plot rows logged after `after_step` (written between the last checkpoint and an
+    interruption), so that the resumed run does not log those steps twice."""
+    for tsv in (live_dir / "plots" / "metrics").rglob("*.tsv"):
+        lines = tsv.read_text().splitlines()
+        if not lines:
+            continue
+        keep = [lines[0]] + [ln for ln in lines[1:] if int(ln.split("\t", 1)[0]) <= after_step]
+        if len(keep) != len(lines):
+            tsv.write_text("\n".join(keep) + "\n")
+
+
+@dataclass
+class Outcome:
+    step: int
+    resumed_from: int
+    losses: dict[str, float]
+    lr: float
+    seconds: float
+    model: nn.Module
+
+
+def train(
+    config: ModelConfig,
+    tokenizer: Tokenizer,
+    dataset: Any,
+    collate: Callable,
+    tp: TrainParams,
+    models_dir: Path,
+    state_dir: Path,
+    live_dir: Path,
+    data_id: str,
+    dist: Dist | None = None,
+    log: Any = None,
+) -> Outcome:
+    """Train (or resume) and write models/. Every rank calls this with its own dataset copy."""
+    log = log or get_logger(STAGE)
+    d = dist or Dist()
+    device = pick_device(d)
+    watch = Stopwatch()
+    seed = int(rng_for(tp.seed, "train", "init").integers(2**31))
+    torch.manual_seed(seed)
+    model = build_model(config, tp.pretrained).to(device)
+    if d.main:
+        log.info(
+            f"model: {config.backbone} at {config.input_size[0]}x{config.input_size[1]}, fusion "
+            f"{config.fusion}, {parameter_count(model) / 1e6:.1f}M parameters "
+            f"(visuomotor head {parameter_count(model.visuomotor) / 1e6:.1f}M), device {device}, "
+            f"{d.world} process(es)"
+        )
+        if tp.pretrained:
+            log.info(f"backbone weights from {tp.pretrained}")
+        else:
+            log.info("no train.pretrained given: the backbone starts from random weights (no ImageNet)")
+        for task, w in (("reg", config.loss_reg), ("cls", config.loss_cls), ("vis", config.loss_vis)):
+            if w == 0:
+                log.info(f"loss weight {task} = 0: that task is off (its head gets no gradient)")
+        if config.loss_ground and config.fusion != "grounded":
+            log.info(f"loss weight ground = {config.loss_ground} is unused: fusion {config.fusion} has no grounding")
+    opt = make_optimizer(model, tp)
+    sched = make_scheduler(opt, tp)
+    fp = fingerprint(config, tp, data_id, d.world)
+
+    # Resume from the last checkpoint when it belongs to this configuration.
+    step, epochs, positions = 0, [0] * d.world, [0] * d.world
+    window: dict[str, float] = {}
+    state_path = state_dir / STATE_FILE
+    if state_path.exists():
+        state = read_state(state_path)
+        if state.get("fingerprint") != fp:
+            if d.main:
+                log.info(f"{state_path}: written for another configuration or data; starting afresh")
+        else:
+            unwrap(model).load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+            step, epochs, positions = int(state["step"]), state["epochs"], state["positions"]
+            window = dict(state["window"])
+            torch.set_rng_state(state["rng"][d.rank])
+            if torch.cuda.is_available() and state.get("cuda_rng", [None] * d.world)[d.rank] is not None:
+                torch.cuda.set_rng_state(state["cuda_rng"][d.rank])
+            if d.main:
+                log.info(f"resuming from {state_path} at step {step} (epoch {epochs[0]}, position {positions[0]})")
+                if step > tp.iterations:
+                    log.info(
+                        f"the saved step {step} is past train.iterations={tp.iterations}: writing that model as it is"
+                    )
+    resumed_from = step
+
+    if d.world > 1:
+        model = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    model.train()
+    live = None
+    if d.main:
+        from dvclive import Live
+
+        if resumed_from:
+            truncate_dvclive(live_dir, resumed_from)
+        live = Live(dir=str(live_dir), resume=bool(resumed_from), dvcyaml=None, save_dvc_exp=False, report=None)
+
+    batches = Batches(dataset, collate, tp.batch_size, tp.workers, epochs[d.rank], positions[d.rank], tp.worker_start)
+    base_lrs = [g["lr"] for g in opt.param_groups]  # the scheduled rates; warm-up scales a copy
+    sums: dict[str, float] = {}
+    count = 0
+    monitor = "vis" if config.loss_vis > 0 else "total"
+    last: dict[str, float] = {}
+    bar = tqdm(total=tp.iterations, initial=step, desc="train", unit="it", disable=not d.main, dynamic_ncols=True)
+    try:
+        while step < tp.iterations:
+            batch = next(batches)
+            inputs = to_device(batch, device)
+            losses, _ = model(
+                inputs["images"],
+                inputs["tokens"],
+                inputs["token_mask"],
+                inputs["targets"],
+                inputs["joints"],
+                camera=inputs["camera"],
+                target_boxes=inputs["target_boxes"],
+            )
+            if not torch.isfinite(losses["total"]):
+                raise FloatingPointError(
+                    f"step {step + 1}: loss {float(losses['total'])} on samples {batch['sample_id']}"
+                )
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            if tp.grad_clip > 0:
+                nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], tp.grad_clip)
+            ramp = warmup_factor(step, tp.warmup)
+            for g, base in zip(opt.param_groups, base_lrs):
+                g["lr"] = base * ramp if ramp < 1 else g["lr"]
+            opt.step()
+            if ramp < 1:
+                for g, base in zip(opt.param_groups, base_lrs):
+                    g["lr"] = base
+            if tp.schedule == "cosine":
+                sched.step()
+                base_lrs = [g["lr"] for g in opt.param_groups]
+            step += 1
+            count += 1
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+                window[k] = window.get(k, 0.0) + float(v.detach())
+            window["n"] = window.get("n", 0.0) + 1
+            bar.update(1)
+
+            if step % tp.log_every == 0 or step == tp.iterations:
+                means = all_mean({k: v / count for k, v in sums.items()}, d, device)
+                last = means
+                sums, count = {}, 0
+                lr = opt.param_groups[0]["lr"]
+                if live is not None:
+                    live.step = step
+                    for k, v in means.items():
+                        live.log_metric(f"train/loss/{k}", v)
+                    live.log_metric("train/lr", lr)
+                    live.make_summary()
+                bar.set_postfix({k: f"{v:.4f}" for k, v in means.items()} | {"lr": f"{lr:.1e}"})
+            if step % tp.plateau_every == 0:
+                n = window.pop("n")
+                metric = all_mean({monitor: window[monitor] / n}, d, device)[monitor]
+                if tp.schedule == "plateau":
+                    sched.step(metric)
+                    base_lrs = [g["lr"] for g in opt.param_groups]
+                if d.main:
+                    log.info(
+                        f"step {step}: mean {monitor} loss over the last {int(n)} iterations {metric:.5f}, "
+                        f"lr {opt.param_groups[0]['lr']:.2e}"
+                    )
+                window = {}
+            if step % tp.checkpoint_every == 0 or step == tp.iterations:
+                save_state(state_path, model, opt, sched, step, batches, window, fp, d)
+    finally:
+        bar.close()
+        batches.close()
+    if d.world > 1:
+        # DDP keeps parameters in step; batch-norm statistics of the last step are per rank:
+        # take rank 0's, so that every rank holds the model that is written.
+        for buf in unwrap(model).buffers():
+            torch.distributed.broadcast(buf, 0)
+
+    if d.main:
+        write_models(models_dir, model, config, tokenizer, step, tp, d, joint_limits(dataset))
+        if live is not None:
+            live.end()
+        log.info(
+            f"trained to step {step} (resumed from {resumed_from}) in {watch.seconds:.1f} s; "
+            f"wrote {models_dir}/model.pt, vocab.json, config.json; metrics in {live_dir}"
+        )
+    if d.world > 1:
+        torch.distributed.barrier()
+    return Outcome(step, resumed_from, last, opt.param_groups[0]["lr"], watch.seconds, unwrap(model))
+
+
+def joint_limits(dataset: Any) -> dict[str, Any] | None:
+    """The joints' names and the range (radians: the training split's min/max) the dataset
+    normalised them by, when it has them."""
+    if not hasattr(dataset, "joint_names"):
+        return None
+    return {
+        "names": list(dataset.joint_names),
+        "lower": [float(v) for v in dataset.joint_lower],
+        "upper": [float(v) for v in dataset.joint_upper],
+        "normalisation": dataset.meta.get("joint_normalisation") if hasattr(dataset, "meta") else None,
+    }
+
+
+def write_models(
+    models_dir: Path,
+    model: nn.Module,
+    config: ModelConfig,
+    tokenizer: Tokenizer,
+    step: int,
+    tp: TrainParams,
+    d: Dist,
+    joints: dict[str, Any] | None = None,
+) -> None:
+    """models/: model.pt (self-contained, for model.checkpoint.load), vocab.json, config.json."""
+    models_dir.mkdir(parents=True, exist_ok=True)
+    save_record(models_dir / "model.pt", model_record(model, config, tokenizer, step, joints))
+    tokenizer.save(models_dir / "vocab.json")
+    write_json(
+        models_dir / "config.json",
+        {"model": config.to_dict(), "train": asdict(tp), "step": step, "world_size": d.world},
+    )

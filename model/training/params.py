@@ -1,0 +1,60 @@
+"""How to train: params.yaml `train`, less the model's own keys."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    """How to train (params.yaml `train`, less the model's own keys)."""
+
+    iterations: int
+    seed: int
+    batch_size: int
+    lr: float
+    betas: tuple[float, float]
+    eps: float
+    optimizer: str  # adam (the paper) | adamw (decoupled weight decay)
+    weight_decay: float
+    warmup: int  # iterations of linear learning-rate warm-up from lr / 100
+    schedule: str  # plateau (the paper: reduce on plateau) | cosine (to 0 at `iterations`)
+    grad_clip: float  # clip the gradients' global norm to this; 0 = off
+    plateau_every: int
+    plateau_patience: int
+    plateau_factor: float
+    checkpoint_every: int
+    log_every: int
+    workers: int
+    worker_start: str
+    pretrained: str | None
+    samples: int  # train on the first N rows of the train split only (0 = all)
+
+    @classmethod
+    def from_params(cls, train: Mapping[str, Any]) -> TrainParams:
+        """From `train` (checked by pipeline.params.train; every key required)."""
+        opt = train["optimizer"]
+        return cls(
+            iterations=int(train["iterations"]),
+            seed=int(train["seed"]),
+            batch_size=int(train["batch_size"]),
+            lr=float(opt["lr"]),
+            betas=tuple(float(b) for b in opt["betas"]),  # type: ignore[arg-type]
+            eps=float(opt["eps"]),
+            optimizer=str(opt["name"]),
+            weight_decay=float(opt["weight_decay"]),
+            warmup=int(train["warmup"]),
+            schedule=str(train["schedule"]),
+            grad_clip=float(train["grad_clip"]),
+            plateau_every=int(train["plateau_every"]),
+            plateau_patience=int(train["plateau_patience"]),
+            plateau_factor=float(train["plateau_factor"]),
+            checkpoint_every=int(train["checkpoint_every"]),
+            log_every=int(train["log_every"]),
+            workers=int(train["workers"]),
+            worker_start=str(train["worker_start"]),
+            pretrained=train["pretrained"] or None,
+            samples=int(train["samples"]),
+        )

@@ -1,0 +1,1 @@
+"""Unit tests of core/: errors, atomic files, seeded randomness, the params reader."""

@@ -1,0 +1,294 @@
+"""The visuomotor network: shapes, task switches, language padding, config and checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torchvision
+
+from core.blocks import CLASS_NAMES
+from core.errors import InputError
+from model.checkpoint import encode, load, save_model
+from model.config import ModelConfig, config_from_params
+from model.network import LossWeights, build_backbone, build_model
+from model.vocab import Tokenizer
+from tests.fixtures.project import BOARD, PARAMS, merged
+
+SIZE = (248, 136)  # (W, H): tiny, so the tests stay fast on two shared cores
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
+
+def tiny(**kw) -> ModelConfig:
+    base = dict(
+        backbone="resnet18",
+        input_size=SIZE,
+        vocab_size=12,
+        max_tokens=8,
+        d_model=16,
+        heads=2,
+        layers=1,
+        ff_dim=32,
+        dropout=0.0,
+        hidden=(32, 32),
+    )
+    return ModelConfig(**{**base, **kw})
+
+
+def batch(n: int = 2, size: tuple[int, int] = SIZE, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    w, h = size
+    images = torch.rand(n, 3, h, w, generator=g)
+    tokens = torch.tensor([[2, 3, 4, 0, 0], [5, 6, 7, 8, 9]][:n])
+    targets = [
+        {"boxes": torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]]), "labels": torch.tensor([1, 9])}
+        for _ in range(n)
+    ]
+    targets[-1] = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.long)}  # no visible block
+    joints = torch.rand(n, 6, generator=g)
+    return images, tokens, tokens != 0, targets, joints
+
+
+@pytest.mark.parametrize("backbone", ["resnet18", "mobilenet_v3_large"])
+def test_output_shapes(backbone):
+    torch.manual_seed(0)
+    cfg = tiny(backbone=backbone)
+    model = build_model(cfg)
+    images, tokens, mask, targets, joints = batch()
+    # The analytic pyramid shapes (they size the dense layer) are the backbone's real ones.
+    features = model.backbone(model.transform(list(images))[0].tensors)
+    assert [tuple(f.shape[-2:]) for f in features.values()] == cfg.level_shapes()
+    assert all(f.shape[1] == 256 for f in features.values())
+    assert model.anchor_generator.num_anchors_per_location() == [9] * 5
+
+    model.train()
+    losses, pred = model(images, tokens, mask, targets, joints)
+    assert set(losses) == {"reg", "cls", "vis", "total"}
+    assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values())
+    assert torch.allclose(losses["total"], losses["reg"] + losses["cls"] + losses["vis"])
+    assert pred.shape == (2, 6)
+
+    model.eval()
+    with torch.no_grad():
+        detections, pred = model(images, tokens, mask)
+    assert pred.shape == (2, 6) and ((pred > 0) & (pred < 1)).all()
+    assert len(detections) == 2
+    for det in detections:
+        assert det["boxes"].shape[1] == 4 and det["scores"].shape == det["labels"].shape
+        assert det["boxes"].shape[0] == det["scores"].shape[0] <= cfg.detections_per_img
+    with torch.no_grad():
+        detections, pred = model(images)  # detection only: no sentence, no joints
+    assert pred is None and len(detections) == 2
+
+
+def test_detections_come_back_in_input_pixels():
+    """Images of another size are resized to the model's input size and the detections mapped
+    back; a low score threshold makes some appear."""
+    torch.manual_seed(0)
+    model = build_model(tiny(score_thresh=0.0, detections_per_img=50)).eval()
+    images = torch.rand(1, 3, 272, 496)  # twice the input size
+    with torch.no_grad():
+        det, pred = model(images, torch.tensor([[2, 3]]))
+    boxes = det[0]["boxes"]
+    assert boxes.shape == (50, 4) and pred.shape == (1, 6)
+    assert boxes[:, 2].max() <= 496 and boxes[:, 3].max() <= 272 and boxes[:, 2].max() > 248
+
+
+HEADS = {
+    "reg": lambda m: [m.head.regression_head],
+    "cls": lambda m: [m.head.classification_head],
+    "vis": lambda m: [m.visuomotor, m.language],
+}
+
+
+@pytest.mark.parametrize("off", ["reg", "cls", "vis"])
+def test_zero_weight_turns_a_task_off(off):
+    torch.manual_seed(0)
+    weights = {"loss_reg": 1.0, "loss_cls": 1.0, "loss_vis": 1.0, f"loss_{off}": 0.0}
+    model = build_model(tiny(**weights)).train()
+    images, tokens, mask, targets, joints = batch()
+    # The bounded box must hit an anchor so that the regression loss is non-zero.
+    losses, _ = model(images, tokens, mask, targets, joints)
+    assert off not in losses and set(losses) == {"reg", "cls", "vis", "total"} - {off}
+    losses["total"].backward()
+    for name, parts in HEADS.items():
+        params = [p for part in parts(model) for p in part.parameters()]
+        if name == off:
+            assert all(not p.requires_grad and p.grad is None for p in params), name
+        else:
+            assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), name
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone.parameters())
+
+
+def test_all_weights_zero_is_an_error():
+    with pytest.raises(ValueError, match="all loss weights"):
+        build_model(tiny(loss_reg=0.0, loss_cls=0.0, loss_vis=0.0))
+    model = build_model(tiny())
+    with pytest.raises(ValueError, match=">= 0"):
+        model.set_loss_weights(LossWeights(reg=-1.0))
+
+
+def test_padding_does_not_change_the_joints():
+    torch.manual_seed(0)
+    model = build_model(tiny()).eval()
+    images = torch.rand(1, 3, SIZE[1], SIZE[0])
+    short = torch.tensor([[4, 5, 6]])
+    padded = torch.tensor([[4, 5, 6, 0, 0]])
+    other = torch.tensor([[4, 5, 7]])
+    with torch.no_grad():
+        a = model(images, short)[1]
+        b = model(images, padded)[1]
+        c = model(images, other)[1]
+    assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(a, c, atol=1e-7)  # the sentence matters
+    with pytest.raises(ValueError, match="max_tokens"):
+        model(images, torch.arange(1, 11)[None])
+
+
+def test_pooled_fusion_is_smaller_and_trains():
+    torch.manual_seed(0)
+    paper, pooled = build_model(tiny()), build_model(tiny(fusion="pooled", pooled_size=(3, 4)))
+    assert pooled.visuomotor.in_features < paper.visuomotor.in_features
+    assert pooled.visuomotor.in_features == (4 * 3 * 4 + 2 * 2) * 9 * 4 + 8 * 4  # P7 (2x2) is kept
+    losses, pred = pooled.train()(*batch())
+    losses["total"].backward()
+    assert pred.shape == (2, 6) and pooled.visuomotor.mlp[0].weight.grad is not None
+
+
+def test_config_round_trip_and_errors():
+    cfg = tiny(fusion="pooled")
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown keys"):
+        ModelConfig.from_dict({**cfg.to_dict(), "lerning_rate": 1})
+    with pytest.raises(ValueError, match="backbone"):
+        tiny(backbone="vgg16")
+    with pytest.raises(ValueError, match="size_divisible"):
+        tiny(size_divisible=20)
+    train = merged(
+        PARAMS["train"],
+        {
+            "backbone": "resnet50",
+            "input_size": [990, 540],
+            "loss": {"reg": 0},
+            "anchors": {"scale_with_input": False},
+            "visuomotor": {"fusion": "pooled"},
+        },
+    )
+    c = config_from_params(train, vocab_size=40, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
+    assert (c.backbone, c.input_size, c.loss_reg, c.vocab_size, c.fusion) == ("resnet50", (990, 540), 0.0, 40, "pooled")
+    assert c.class_names == CLASS_NAMES
+    # The paper's 990 x 540 pyramid: padded to 992 x 544.
+    assert c.level_shapes() == [(68, 124), (34, 62), (17, 31), (9, 16), (5, 8)]
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    tok = Tokenizer.build(["pick up the red cube", "the blue pyramid"])
+    cfg = tiny(vocab_size=len(tok))
+    model = build_model(cfg).eval()
+    save_model(tmp_path / "model.pt", model, cfg, tok, step=7)
+    loaded = load(tmp_path)  # a folder holding model.pt
+    assert loaded.tokenizer == tok and loaded.class_names == CLASS_NAMES and loaded.step == 7
+    assert loaded.config == cfg and not loaded.training
+    tokens, mask = encode(loaded.tokenizer, ["the red cube", "pick up the blue pyramid now"])
+    assert tokens[1, -1] == 1  # "now" is unknown
+    images = torch.rand(2, 3, SIZE[1], SIZE[0])
+    with torch.no_grad():
+        assert torch.equal(model(images, tokens, mask)[1], loaded(images, tokens, mask)[1])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.pt"):
+        load(tmp_path / "bad.pt")
+
+
+def test_pretrained_backbone_weights(tmp_path):
+    torch.manual_seed(1)
+    ref = torchvision.models.resnet18(weights=None)
+    torch.save(ref.state_dict(), tmp_path / "r18.pth")
+    bb = build_backbone("resnet18", pretrained=tmp_path / "r18.pth")
+    assert torch.equal(bb.body.conv1.weight, ref.conv1.weight)
+    assert isinstance(bb.body.bn1, torchvision.ops.FrozenBatchNorm2d)  # auto: frozen with weights
+    assert isinstance(build_backbone("resnet18").body.bn1, torch.nn.BatchNorm2d)  # trainable without
+    torch.save(torchvision.models.resnet34(weights=None).state_dict(), tmp_path / "r34.pth")
+    with pytest.raises(InputError, match="r34.pth"):
+        build_backbone("resnet18", pretrained=tmp_path / "r34.pth")
+
+
+# ----------------------------------------------------------------------------- the CPU recipe's parts
+
+
+def _camera(n: int) -> torch.Tensor:
+    """A camera 0.5 m above and in front of the board (fx, fy, cx, cy, R, t) for SIZE images."""
+    from model.data import camera_vector
+    from model.predict import scaled_camera
+    from tests.fixtures.cameras import look_at_calibration
+
+    cam = camera_vector(scaled_camera(look_at_calibration(BOARD), (990, 540)))
+    return torch.from_numpy(cam)[None].repeat(n, 1)
+
+
+def test_group_norm_everywhere_and_scaled_anchors():
+    train = merged(
+        PARAMS["train"],
+        {
+            "backbone": "resnet18",
+            "input_size": [496, 272],
+            "norm": "group",
+            "fpn_channels": 64,
+            "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": True},
+        },
+    )
+    cfg = config_from_params(train, vocab_size=12, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
+    assert cfg.anchor_sizes == pytest.approx(
+        [30 * 496 / 990, 53 * 496 / 990, 90 * 496 / 990, 100 * 496 / 990, 150 * 496 / 990], abs=1e-3
+    )
+    model = build_model(cfg)
+    kinds = {type(m).__name__ for m in model.modules()}
+    assert "GroupNorm" in kinds and "BatchNorm2d" not in kinds and "FrozenBatchNorm2d" not in kinds
+    with pytest.raises(ValueError, match="group"):
+        build_backbone("mobilenet_v2", norm="group")
+
+
+def test_smooth_l1_beta_is_the_configured_one():
+    torch.manual_seed(0)
+    images, tokens, mask, targets, joints = batch()
+    losses = {}
+    for beta in (1.0 / 9.0, 1.0):
+        torch.manual_seed(0)
+        model = build_model(tiny(smooth_l1_beta=beta, loss_cls=0.0, loss_vis=0.0)).train()
+        losses[beta] = float(model(images, tokens, mask, targets, joints)[0]["reg"])
+    assert losses[1.0 / 9.0] > losses[1.0]  # a smaller beta: the L1 part starts earlier (larger loss)
+
+
+def test_grounded_head_trains_and_follows_the_camera():
+    torch.manual_seed(0)
+    cfg = tiny(
+        fusion="grounded", camera=True, norm="group", fpn_channels=32, loss_ground=1.0, replay=16, replay_batch=4
+    )
+    model = build_model(cfg).train()
+    images, tokens, mask, targets, joints = batch()
+    target_boxes = torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]])
+    losses, pred = model(images, tokens, mask, targets, joints, camera=_camera(2), target_boxes=target_boxes)
+    assert set(losses) == {"reg", "cls", "vis", "ground", "replay", "total"}
+    assert torch.allclose(losses["total"], sum(losses[k] for k in ("reg", "cls", "vis", "ground", "replay")))
+    losses["total"].backward()
+    assert model.visuomotor.tower.query.weight.grad is not None
+    with pytest.raises(ValueError, match="target_boxes"):
+        model(images, tokens, mask, targets, joints, camera=_camera(2))
+    model.eval()
+    with torch.no_grad():
+        _, a = model(list(images), tokens, mask, camera=_camera(2))
+        moved = _camera(2)
+        moved[:, 13] += 0.05  # the board 5 cm to the side: the same pixels are other cells
+        _, b = model(list(images), tokens, mask, camera=moved)
+        _, c, alt = model(list(images), tokens, mask, camera=_camera(2), alt_tokens=tokens, alt_mask=mask)
+    assert torch.equal(a, c) and torch.equal(a, alt)
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="camera"):
+        with torch.no_grad():
+            model(list(images), tokens, mask)
+
+
+def test_loss_ground_is_unused_without_the_grounded_head():
+    model = build_model(tiny(fusion="pooled", pooled_size=(3, 4), loss_ground=1.0))
+    assert model.loss_weights.ground == 0.0

@@ -1,0 +1,1 @@
+"""Tests of the command-line tools: experiment studies, prediction, benchmarks."""

@@ -1,0 +1,94 @@
+"""The benches run as modules (`python -m bench.<name>` from the project root) without path hacks,
+and write their figures as JSON (bench.figures)."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.fixtures.pipeline_repo import env
+
+ROOT = Path(__file__).resolve().parents[2]
+BENCH = ROOT / "bench"
+BENCHES = sorted(p.stem for p in BENCH.glob("*.py") if p.stem not in ("__init__", "figures"))
+
+
+def test_the_benches_are_found():
+    assert set(BENCHES) >= {
+        "calibration_accuracy",
+        "geometry_oracle",
+        "ik_speed",
+        "loader_speed",
+        "render_speed",
+        "train_step",
+    }
+
+
+@pytest.mark.parametrize("name", BENCHES)
+def test_bench_runs_as_a_module(name):
+    """--help imports the module and its top-level imports; env() drops PYTHONPATH, so only the
+    project root (the working directory of `python -m`) and the installed packages are on the path."""
+    e = env()
+    assert "PYTHONPATH" not in e
+    proc = subprocess.run(
+        [sys.executable, "-m", f"bench.{name}", "--help"], cwd=ROOT, env=e, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "usage:" in proc.stdout
+    if name != "geometry_oracle":  # it writes reports/learning/geometry_oracle.json (--out)
+        assert "--json" in proc.stdout
+
+
+def test_no_path_hacks_in_bench():
+    offenders = [p.name for p in sorted(BENCH.glob("*.py")) if "sys.path" in p.read_text() or "E402" in p.read_text()]
+    assert not offenders
+
+
+def test_write_figures(tmp_path):
+    from bench.figures import write_figures
+
+    figures = {
+        "rate": np.float64(2.5),
+        "n": np.int64(3),
+        "ok": np.bool_(True),
+        "xs": np.arange(3),
+        "nested": {"ms": [np.float32(1.5), 2.0]},
+        "label": "990 x 540",
+    }
+    out = write_figures("demo", figures, tmp_path / "sub" / "demo.json")
+    assert out == tmp_path / "sub" / "demo.json"
+    doc = json.loads(out.read_text())
+    assert doc["bench"] == "demo"
+    assert doc["figures"] == {
+        "rate": 2.5,
+        "n": 3,
+        "ok": True,
+        "xs": [0, 1, 2],
+        "nested": {"ms": [1.5, 2.0]},
+        "label": "990 x 540",
+    }
+    ctx = doc["context"]
+    assert ctx["argv"] == list(sys.argv)
+    assert ctx["host"] == platform.node()
+    assert ctx["cpu_count"] == os.cpu_count()
+    utc = datetime.fromisoformat(ctx["utc"])
+    assert utc.utcoffset() is not None and utc.utcoffset().total_seconds() == 0
+    assert sorted(tmp_path.rglob("*")) == [tmp_path / "sub", out]  # no temporary file left behind
+
+
+def test_write_figures_default_path(tmp_path, monkeypatch):
+    from bench import figures
+
+    assert figures.REPORT_DIR == ROOT / "reports" / "bench"
+    monkeypatch.setattr(figures, "REPORT_DIR", tmp_path / "reports" / "bench")
+    out = figures.write_figures("loader_speed", {"images_per_s": 1.0})
+    assert out == tmp_path / "reports" / "bench" / "loader_speed.json"
+    assert json.loads(out.read_text())["figures"] == {"images_per_s": 1.0}

@@ -1,0 +1,95 @@
+"""Predict with a trained model: the six joint angles and the detected blocks for one image and
+one sentence, and a picture of them.
+
+    python -m tools.predict --checkpoint models/ --image img.jpg --text "pick up the red cube"
+    python -m tools.predict ... --calibration data/calibration/bg12.json --out prediction.jpg
+
+Prints the angles (rad and deg) and the detections; writes the image with the boxes and the
+predicted target drawn. The predicted target is the detection the predicted grasp reaches: with
+`--calibration` (the photo's board pose, data/calibration/<id>.json) the angles go through
+MuJoCo forward kinematics and the grasp point is projected into the image; the target is the
+detection whose box centre lies nearest to it. Without a calibration the grasp point cannot be
+placed in the image, and the target shown is the best-scoring detection of the colour (and
+shape) the sentence names first (marked as such).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from core.camera import read_calibration
+from core.errors import InputError
+from model.predict import draw, format_prediction, load_image, predict, to_input
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.predict", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="models/ folder or a model.pt file")
+    ap.add_argument("--image", required=True)
+    ap.add_argument("--text", required=True, help="the sentence naming the target block")
+    ap.add_argument("--out", help="output image (default: <image>.prediction.jpg beside the image)")
+    ap.add_argument("--score", type=float, default=0.3, help="detections below this score are not shown")
+    ap.add_argument("--calibration", help="data/calibration/<id>.json of the image's photo: places the grasp point")
+    ap.add_argument("--params", default="params.yaml", help="backgrounds.board (board placement) with --calibration")
+    ap.add_argument("--device", default="cpu")
+    a = ap.parse_args(argv)
+    import cv2
+
+    from model.checkpoint import load
+
+    notes: list[str] = []
+    try:
+        model = load(a.checkpoint, a.device)
+        image = load_image(a.image, notes)
+        to_input(image, model.config.input_size, notes)  # refuses what it cannot use; says what it does
+        for note in notes:
+            print(f"note: {a.image}: {note}", file=sys.stderr)
+        from model.vocab import Tokenizer
+
+        words = Tokenizer.split(a.text)
+        unknown = [w for w in words if w not in model.tokenizer.stoi]
+        if words and 2 * len(unknown) > len(words):  # the model would read little but <unk> tokens
+            shown = ", ".join(repr(w) for w in list(dict.fromkeys(unknown))[:8])
+            print(
+                f"warning: {len(unknown)} of {len(words)} words are not in the model's vocabulary "
+                f"({shown}{', ...' if len(set(unknown)) > 8 else ''}): the sentence can hardly name a "
+                f"block (the vocabulary holds the {len(model.tokenizer) - 2} words of the training "
+                f"sentences)",
+                file=sys.stderr,
+            )
+        calib = grasp_point = None
+        if a.calibration:
+            from core.board import Board
+            from datagen.robot import Robot
+            from pipeline.params import backgrounds as backgrounds_params
+            from pipeline.params import load_params
+
+            calib = read_calibration(a.calibration)
+            board = Board.from_params(load_params(backgrounds_params.SECTION, path=a.params)["backgrounds"]["board"])
+            grasp_point = Robot(board).fk_board
+        pred = predict(model, image, a.text, a.score, calib, grasp_point, a.device)
+    except (InputError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_prediction(pred))
+    out = Path(a.out) if a.out else Path(a.image).with_suffix(".prediction.jpg")
+    pic = draw(
+        image, pred.boxes, pred.labels, pred.scores, pred.class_names, pred.target, pred.grasp_px, caption=a.text
+    )
+    from core.files import atomic_path
+
+    with atomic_path(out) as tmp:
+        ok, buf = cv2.imencode(out.suffix or ".jpg", cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+        if not ok:
+            print(f"error: cannot encode {out}", file=sys.stderr)
+            return 2
+        tmp.write_bytes(buf.tobytes())
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
