@@ -15,6 +15,11 @@ def quote(value: object, limit: int = 80) -> str:
     return f"{text[:limit]!r}... ({len(text):,} characters)"
 
 
+def one_line(text: str) -> str:
+    """`text` with its line breaks written as \\n (an input's key or value may hold them)."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
 def shorten(text: str, limit: int) -> str:
     """`text` cut in the middle when longer than `limit`: its start and its end (where messages
     put their advice) stay, with how much was left out."""
@@ -35,6 +40,5 @@ class InputError(ValueError):
 
     def __init__(self, file: str | os.PathLike, element: str, reason: str):
         self.file, self.element, self.reason = str(file), str(element), str(reason)
-        super().__init__(
-            f"{file}: {shorten(self.element, self.ELEMENT_LIMIT)}: {shorten(self.reason, self.REASON_LIMIT)}"
-        )
+        element, reason = one_line(self.element), one_line(self.reason)
+        super().__init__(f"{file}: {shorten(element, self.ELEMENT_LIMIT)}: {shorten(reason, self.REASON_LIMIT)}")

@@ -90,3 +90,11 @@ def test_block_noise_ranges_and_clean_variant():
     assert np.abs(n.displacement).max() <= 0.01
     again = block_noise(0, "s", 2, 2000, r)
     assert np.array_equal(n.displacement, again.displacement)
+
+
+def test_an_input_error_is_one_line_whatever_the_input_holds():
+    """A key or value read from a file may hold line breaks (hypothesis found `{"\\n": 0}` as a
+    params section): the message writes them as \\n, the attributes keep them."""
+    e = InputError("params.yaml", "backgrounds.\n", "unknown key\r\nexpected one of ...")
+    assert str(e) == "params.yaml: backgrounds.\\n: unknown key\\r\\nexpected one of ..."
+    assert e.element == "backgrounds.\n"
