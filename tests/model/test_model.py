@@ -12,7 +12,7 @@ from model.checkpoint import encode, load, save_model
 from model.config import ModelConfig, config_from_params
 from model.network import LossWeights, build_backbone, build_model
 from model.vocab import Tokenizer
-from tests.fixtures.project import BOARD, PARAMS, merged
+from tests.fixtures.project import BOARD, PARAMS, merged, tiny_config
 
 SIZE = (248, 136)  # (W, H): tiny, so the tests stay fast on two shared cores
 
@@ -21,19 +21,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def tiny(**kw) -> ModelConfig:
-    base = dict(
-        backbone="resnet18",
-        input_size=SIZE,
-        vocab_size=12,
-        max_tokens=8,
-        d_model=16,
-        heads=2,
-        layers=1,
-        ff_dim=32,
-        dropout=0.0,
-        hidden=(32, 32),
-    )
-    return ModelConfig(**{**base, **kw})
+    return tiny_config(**{"input_size": SIZE, "vocab_size": 12, "max_tokens": 8, **kw})
 
 
 def batch(n: int = 2, size: tuple[int, int] = SIZE, seed: int = 0):

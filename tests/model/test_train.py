@@ -35,6 +35,7 @@ from model.training import Batches, TrainParams, build_tokenizer, init_distribut
 from model.vocab import Tokenizer  # noqa: E402
 from pipeline.train import run  # noqa: E402
 from tests.fixtures.project import PARAMS, merged, train_params  # noqa: E402
+from tests.fixtures.project import tiny_config as small_config  # noqa: E402
 
 SIZE = (248, 136)
 COLOURS = ["red", "green", "blue", "yellow"]
@@ -122,20 +123,7 @@ def tokenizer_for(n: int) -> Tokenizer:
 
 
 def tiny_config(vocab: int, **kw) -> ModelConfig:
-    base = dict(
-        backbone="resnet18",
-        input_size=SIZE,
-        vocab_size=vocab,
-        max_tokens=12,
-        d_model=16,
-        heads=2,
-        layers=1,
-        ff_dim=32,
-        dropout=0.0,
-        hidden=(32, 32),
-        fpn_channels=64,
-    )
-    return ModelConfig(**{**base, **kw})
+    return small_config(**{"input_size": SIZE, "vocab_size": vocab, "max_tokens": 12, "fpn_channels": 64, **kw})
 
 
 def tiny_params(**kw) -> TrainParams:

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from model.checkpoint import save_model
-from model.config import ModelConfig
 from model.network import build_model
 from model.predict import load_image, to_input
 from model.vocab import Tokenizer
+from tests.fixtures.project import tiny_config
 from tools.predict import main
 
 SIZE = (248, 136)  # (W, H) of the tiny model's input
@@ -24,19 +24,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     tok = Tokenizer.build(["pick up the red cube", "take the blue pyramid"])
-    cfg = ModelConfig(
-        backbone="resnet18",
-        input_size=SIZE,
-        vocab_size=len(tok),
-        max_tokens=8,
-        d_model=16,
-        heads=2,
-        layers=1,
-        ff_dim=32,
-        dropout=0.0,
-        hidden=(32, 32),
-        fpn_channels=32,
-    )
+    cfg = tiny_config(input_size=SIZE, vocab_size=len(tok), max_tokens=8, fpn_channels=32)
     path = tmp_path_factory.mktemp("model") / "model.pt"
     save_model(path, build_model(cfg).eval(), cfg, tok, step=1)
     return path
