@@ -1,7 +1,27 @@
 # The whole pipeline at a glance: etr -> backgrounds -> calibrate -> render -> ik -> shards -> train -> evaluate
+# (and check_params beside them: every params.yaml key checked on every `dvc repro`)
 # Code deps of a stage: its module, its library folder (datagen/<lib>, model/training, evaluation) and the
 # core/ and pipeline/params/ files it imports; tests/pipeline/test_stage_deps.py checks them against the imports.
 stages:
+  check_params:
+    # every key of params.yaml checked after each edit of it, also when no other stage reruns;
+    # no stage depends on its output
+    cmd: python -m pipeline.check_params
+    deps:
+      - params.yaml
+      - pipeline/check_params.py
+      - pipeline/params
+      - core/blocks.py
+      - core/camera.py
+      - core/cli.py
+      - core/crop.py
+      - core/errors.py
+      - core/files.py
+      - core/log.py
+      - core/params.py
+      - model/config.py
+    outs:
+      - data/params/checked.json
   etr:
     cmd: python -m pipeline.etr
     deps:
@@ -218,20 +238,30 @@ stages:
       - model/training
       - model/visuomotor.py
       - model/vocab.py
+      - datagen/shards/inputs.py   # the IK table's one reader (the cell head's outputs)
       - core/blocks.py
+      - core/board.py
+      - core/camera.py
       - core/cli.py
+      - core/crop.py
       - core/errors.py
       - core/files.py
+      - core/joints.py
       - core/log.py
+      - core/nico_arm.py
+      - core/noise.py
       - core/params.py
       - core/rng.py
       - core/shards.py
+      - core/tables.py
       - pipeline/params/__init__.py
       - pipeline/params/backgrounds.py
       - pipeline/params/train.py
       - data/shards
+      - data/ik/grid.parquet   # the IK table: the cell head outputs its joints (visuomotor.reach: cell)
     params:
       - train
+      - backgrounds.board.squares       # the board crop and the cell head's grid
       - backgrounds.board.square_size   # the grounded head's camera rays
       - backgrounds.board.block_size
       - backgrounds.board.levels
@@ -269,6 +299,7 @@ stages:
       - core/board.py
       - core/camera.py
       - core/cli.py
+      - core/crop.py
       - core/errors.py
       - core/files.py
       - core/joints.py
@@ -296,30 +327,40 @@ stages:
     metrics:
       - reports/metrics.json:
           cache: false
+          persist: true   # written atomically by the stage: an interrupted run keeps the committed ones
     plots:
       - reports/evaluate/per_class.csv:
           cache: false
+          persist: true
           template: bar_horizontal
           x: ap
           y: class
       - reports/evaluate/mse_by_blocks.csv:
           cache: false
+          persist: true
           x: n_blocks
           y: mse
       - reports/evaluate/reach_by_same_class.csv:
           cache: false
+          persist: true
           x: same_class_blocks
           y: success_rate
       - reports/evaluate/figures:
           cache: false
+          persist: true
     outs:
       - reports/index.html:
           cache: false
+          persist: true
       - reports/evaluate/per_cell.csv:
           cache: false
+          persist: true
       - reports/evaluate/per_joint.csv:
           cache: false
+          persist: true
       - reports/evaluate/predictions.csv:
           cache: false
+          persist: true
       - reports/evaluate/per_background.csv:
           cache: false
+          persist: true

@@ -120,15 +120,19 @@ shards:
   compression: zstd        # Parquet codec of the columns other than the JPEG bytes (stored as they are)
 
 train:                   # the CPU profile: learns from random weights in ~1 h on 2 cores (README; the paper's: `python -m tools.experiments queue paper`)
-  backbone: resnet18     # resnet18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121 (paper: resnet152)
+  backbone: resnet10     # resnet10 (torchvision's ResNet, 1 block per stage)|18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121 (paper: resnet152)
   pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
   norm: group            # group: GroupNorm in backbone, FPN and heads (from scratch, any batch); auto: BN, frozen with pretrained weights; batch|frozen
   trainable_layers: 5    # ResNet stages that train (5 = all)
-  fpn_channels: 128      # FPN and head width (paper: 256)
-  input_size: [496, 272] # [width, height] the images are resized to (paper: [990, 540])
+  fpn_channels: 64       # FPN and head width (paper: 256)
+  pyramid_levels: 3      # 3: P3-P5 (blocks are 8-17 px in the crop); 5: P3-P7 (paper)
+  head_depth: 2          # conv layers of the classification and regression heads (paper: 4)
+  frame: board           # board: each image's board crop (core.crop: the board + a full stack, from its calibration); image: the whole image (paper)
+  crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
+  input_size: [320, 192] # [width, height] the model sees: the crop's size (paper: the whole image at [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
-  iterations: 3600       # ~50 min here (paper: 32000)
-  batch_size: 2          # per process (paper: 1)
+  iterations: 3600       # ~49 min here, 28,800 images (paper: 32000)
+  batch_size: 8          # per process (paper: 1)
   samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)
   seed: 0                # initial weights and data order; the paper's three repetitions are seeds 0, 1, 2
   loss: {reg: 1.0, cls: 1.0, vis: 1.0, ground: 1.0}   # l1 SL1 + l2 FL + l3 MSE (+ grounding, fusion grounded); 0 turns a task off
@@ -144,11 +148,11 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   log_every: 20          # dvclive points: mean of each loss over this many iterations
   workers: 1             # DataLoader processes per training process
   worker_start: spawn    # spawn|forkserver|fork: forked workers can deadlock on thread pools the parent started
-  anchors:               # the original implementation's tuned anchors (P3-P7, strides 8..128)
-    sizes: [30, 53, 90, 100, 150]
-    ratios: [0.5, 1.0, 1.5]
-    scales: [1.0, 1.26, 1.587]
-    scale_with_input: true   # sizes are pixels of the 990-wide image: scale them with input_size (paper: false, 990 wide)
+  anchors:               # one size per pyramid level from P3 (paper: the original implementation's [30, 53, 90, 100, 150] on P3-P7)
+    sizes: [10, 20, 40]      # pixels of the crop: a block is 8-17 px wide there
+    ratios: [0.7, 1.0, 1.4]  # a block's box is about square (paper: [0.5, 1.0, 1.5])
+    scales: [1.0, 1.41]      # (paper: [1.0, 1.26, 1.587])
+    scale_with_input: false  # true: sizes are pixels of a 990-wide image, scaled with input_size
   language:              # Transformer encoder over the word ids
     max_tokens: 64       # the semantic nodes' width; a longer training sentence is an error
     d_model: 128
@@ -158,10 +162,11 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     dropout: 0.1
   visuomotor:
     fusion: grounded     # grounded: sentence attention over the anchors + camera rays (model/grounding.py); paper: every anchor's nodes; pooled: pyramid pooled
+    reach: cell          # (grounded) cell: score the target's grid cell, output its IK joints (model/grounding.py); regress: an MLP regresses the joints
     teacher_forcing: 0.5 # (grounded) share of training samples whose joints MLP gets the true target box instead of the attended one
     feature_dim: 0       # (grounded) attended visual features beside the box geometry; 0 = geometry alone
     replay: 4096         # (grounded) the joints MLP also fits the true boxes of the last N training samples seen ...
-    replay_batch: 64     # ... this many per step (0 replay = off)
+    replay_batch: 256    # ... this many per step (0 replay = off)
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression
     semantic_nodes: 4    # (paper/pooled) per token

@@ -4,6 +4,13 @@ into the head's MLP, trained on the training backgrounds, measured on the valida
 
     python -m bench.geometry_oracle                 # both inputs, 4000 steps of batch 64
     python -m bench.geometry_oracle --steps 1000 --batch 2
+    python -m bench.geometry_oracle --frame board --input-size 384 224 --heads regress cell
+
+--heads: `regress` (the MLP regresses the joints) and/or `cell` (the cell head: grid-cell logits
+from the geometry and the rays' prior, the IK table's joints under them; camera rays only).
+--frame board: boxes and cameras in each background's board crop (core.crop), as the model sees
+them with train.frame: board. Reach success: the grasp site (forward kinematics of the predicted
+joints) within 13 mm (half a block edge) of the target's centre, per validation background too.
 
 Reads data/shards (metadata columns only: no images). Prints train/val MSE and the ratio to the
 constant predictor per input and per validation background; writes the figures as JSON to
@@ -22,59 +29,112 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def load(shard_dir: Path, split: str, input_size: tuple[int, int]):
+def load(shard_dir: Path, split: str, input_size: tuple[int, int], region=None):
     import numpy as np
     import pandas as pd
     import pyarrow.parquet as pq
     import torch
 
+    from core.crop import Crop, board_crop
     from core.shards import shard_files, shard_metadata
     from model.data import camera_vector
 
     md = shard_metadata(shard_dir)
-    cams = {bg: camera_vector(c) for bg, c in md["cameras"].items()}
     W, H = md["image_size"]
+    if region is not None:
+        crops = {bg: board_crop(c, (W, H), region, input_size) for bg, c in md["cameras"].items()}
+        cams = {bg: camera_vector(crops[bg].camera(c)) for bg, c in md["cameras"].items()}
+    else:
+        resize = Crop(0.0, 0.0, input_size[0] / W, input_size[1] / H, input_size)
+        crops = {bg: resize for bg in md["cameras"]}
+        cams = {bg: camera_vector(c) for bg, c in md["cameras"].items()}
+    cols = ["background_id", "target_box", "joints_norm", "joints", "target_cell"]
     df = pd.concat(
-        [
-            pq.read_table(f, columns=["background_id", "target_box", "joints_norm"]).to_pandas()
-            for f in shard_files(shard_dir, split)
-        ],
-        ignore_index=True,
+        [pq.read_table(f, columns=cols).to_pandas() for f in shard_files(shard_dir, split)], ignore_index=True
     )
-    scale = torch.tensor([input_size[0] / W, input_size[1] / H] * 2)
-    box = torch.tensor(np.stack(df["target_box"].map(np.asarray)), dtype=torch.float32) * scale
+    box = torch.tensor(
+        np.stack([crops[b].boxes_to_crop(t)[0] for b, t in zip(df["background_id"], df["target_box"])]),
+        dtype=torch.float32,
+    )
     cam = torch.from_numpy(np.stack([cams[b] for b in df["background_id"]]))
     joints = torch.tensor(np.stack(df["joints_norm"].map(np.asarray)), dtype=torch.float32)
-    return box, cam, joints, df["background_id"].to_numpy(), (W, H)
+    cells = np.stack(df["target_cell"].map(np.asarray)).astype(int)
+    image_size = input_size if region is not None else (W, H)
+    return box, cam, joints, df["background_id"].to_numpy(), image_size, cells
+
+
+def reach(joints_norm, cells, lower, upper, board):
+    """Per row: distance (m) of the grasp site (FK of the denormalised joints) to the target's centre."""
+    import numpy as np
+
+    from core.joints import denormalise
+    from datagen.robot import Robot
+
+    robot = Robot(board)
+    q = denormalise(np.asarray(joints_norm, float), lower, upper)
+    target = board.cell_centre(cells[:, 0], cells[:, 1], cells[:, 2])
+    return np.array([np.linalg.norm(robot.fk_board(qi) - t) for qi, t in zip(q, target)])
 
 
 def run(
-    camera: bool, steps: int, batch: int, lr: float, seed: int, shard_dir: Path, input_size: tuple[int, int]
+    camera: bool,
+    steps: int,
+    batch: int,
+    lr: float,
+    seed: int,
+    shard_dir: Path,
+    input_size: tuple[int, int],
+    head_kind: str = "regress",
+    region=None,
+    board=None,
+    ik_grid: Path = ROOT / "data" / "ik" / "grid.parquet",
 ) -> dict:
+    import numpy as np
     import torch
+    from torch.nn import functional as F
 
+    from core.shards import joint_limits
     from model.grounding import GroundedReachHead
+    from model.training.batches import cell_index
 
     torch.manual_seed(seed)
-    btr, ctr, jtr, _, image_size = load(shard_dir, "train", input_size)
-    bva, cva, jva, bgva, _ = load(shard_dir, "val", input_size)
-    head = GroundedReachHead(8, 9, 8, input_size, image_size, hidden=(256, 256), camera=camera)
+    btr, ctr, jtr, _, image_size, celltr = load(shard_dir, "train", input_size, region)
+    bva, cva, jva, bgva, _, cellva = load(shard_dir, "val", input_size, region)
+    _, lower, upper = joint_limits(shard_dir)
+    head = GroundedReachHead(
+        8, 9, 8, input_size, image_size, hidden=(256, 256), camera=camera, reach=head_kind, levels=board.levels
+    )
+    if head_kind == "cell":
+        from pipeline.train import cell_table
+
+        head.set_cell_joints(cell_table(ik_grid, board.squares, board.levels, lower, upper))
+    grid = (board.squares, board.levels)
+    ctr_idx = cell_index(torch.from_numpy(celltr), grid)
     gtr, gva = head.geometry(btr, ctr).detach(), head.geometry(bva, cva).detach()
-    opt = torch.optim.AdamW(head.mlp.parameters(), lr=lr)
+    opt = torch.optim.AdamW(head.parameters(), lr=lr)
     t = time.perf_counter()
     for _ in range(steps):
         idx = torch.randint(0, len(gtr), (batch,))
-        loss = ((head.mlp(gtr[idx]) - jtr[idx]) ** 2).mean()
+        pred, logits = head.outputs(gtr[idx])
+        loss = ((pred - jtr[idx]) ** 2).mean()
+        if logits is not None:
+            loss = loss + F.cross_entropy(logits, ctr_idx[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
-        err_va = ((head.mlp(gva) - jva) ** 2).mean(1)
-        err_tr = ((head.mlp(gtr) - jtr) ** 2).mean(1)
+        pva, pva_cells = head.outputs(gva)
+        err_va = ((pva - jva) ** 2).mean(1)
+        err_tr = ((head.outputs(gtr)[0] - jtr) ** 2).mean(1)
+    dist = reach(pva.numpy(), cellva, lower, upper, board)
+    ok = dist <= board.block_size / 2
     const_va = float(((jtr.mean(0) - jva) ** 2).mean())
     const_tr = float(((jtr.mean(0) - jtr) ** 2).mean())
-    return {
+    out = {
+        "head": head_kind,
         "camera": camera,
+        "frame": "board" if region is not None else "image",
+        "input_size": list(input_size),
         "steps": steps,
         "batch": batch,
         "lr": lr,
@@ -84,8 +144,16 @@ def run(
         "val_mse": float(err_va.mean()),
         "val_constant_mse": const_va,
         "val_ratio": float(err_va.mean()) / const_va,
+        "val_reach_success": float(ok.mean()),
+        "val_mean_distance_mm": float(dist.mean() * 1000),
+        "val_median_distance_mm": float(np.median(dist) * 1000),
         "per_background": {bg: float(err_va[bgva == bg].mean()) / const_va for bg in sorted(set(bgva))},
+        "per_background_reach_success": {bg: float(ok[bgva == bg].mean()) for bg in sorted(set(bgva))},
     }
+    if pva_cells is not None:
+        hit = pva_cells.argmax(1).numpy() == cell_index(torch.from_numpy(cellva), grid).numpy()
+        out["val_cell_accuracy"] = float(hit.mean())
+    return out
 
 
 def main() -> None:
@@ -96,18 +164,37 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--input-size", type=int, nargs=2, default=(496, 272))
+    ap.add_argument("--heads", nargs="+", default=["regress"], choices=["regress", "cell"])
+    ap.add_argument("--frame", default="image", choices=["image", "board"])
+    ap.add_argument("--ik-grid", type=Path, default=ROOT / "data" / "ik" / "grid.parquet")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "learning" / "geometry_oracle.json")
     a = ap.parse_args()
     import torch
 
+    from core.board import Board
+    from core.crop import BoardRegion
+    from pipeline.params.all_sections import load_all_params
+
     torch.set_num_threads(1)
-    rows = [run(cam, a.steps, a.batch, a.lr, a.seed, a.shards, tuple(a.input_size)) for cam in (True, False)]
+    params = load_all_params()
+    board = Board.from_params(params["backgrounds"]["board"])
+    region = None
+    if a.frame == "board":
+        region = BoardRegion.from_board(params["backgrounds"]["board"], params["train"]["crop_margin"])
+    size = (a.input_size[0], a.input_size[1])
+    variants = [(h, cam) for h in a.heads for cam in ((True, False) if h == "regress" else (True,))]
+    rows = [
+        run(cam, a.steps, a.batch, a.lr, a.seed, a.shards, size, h, region, board, a.ik_grid) for h, cam in variants
+    ]
     for r in rows:
         print(
-            f"true target box {'+ camera rays' if r['camera'] else 'alone      '}: val MSE {r['val_mse']:.4f} "
-            f"= {r['val_ratio']:.3f} x constant ({r['val_constant_mse']:.4f}); train {r['train_mse']:.4f} "
-            f"= {r['train_mse'] / r['train_constant_mse']:.3f} x; per val background "
-            + ", ".join(f"{k} {v:.3f}" for k, v in r["per_background"].items())
+            f"{r['head']:<8} true target box {'+ camera rays' if r['camera'] else 'alone      '} ({r['frame']}): "
+            f"val MSE {r['val_mse']:.4f} = {r['val_ratio']:.3f} x constant ({r['val_constant_mse']:.4f}); "
+            f"train {r['train_mse'] / r['train_constant_mse']:.3f} x; reach success {r['val_reach_success']:.3f} "
+            f"(median {r['val_median_distance_mm']:.1f} mm)"
+            + (f", cell accuracy {r['val_cell_accuracy']:.3f}" if "val_cell_accuracy" in r else "")
+            + "; per val background reach "
+            + ", ".join(f"{k} {v:.2f}" for k, v in r["per_background_reach_success"].items())
             + f"; {r['steps']} steps of {r['batch']} in {r['seconds']:.1f} s"
         )
     a.out.parent.mkdir(parents=True, exist_ok=True)

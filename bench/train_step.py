@@ -3,6 +3,13 @@ torchvision RetinaNet with the same backbone, anchors and input size, measured i
 
     python -m bench.train_step                       # resnet18 and resnet50 at 990 x 540, CPU
     python -m bench.train_step --backbones resnet152 --reps 20 --warmup 3   # e.g. on a GPU
+    python -m bench.train_step --profiles cpu-v1 params   # the train stage's own loop on data/shards
+
+--profiles: each profile (`params` = params.yaml; any other name = a recipe of tools.learning,
+e.g. `cpu-v1`, the CPU profile before issue 19) trains with the train stage's own code (loader,
+crop, losses, grounding, replay, optimiser) on the workspace's shards in a subprocess, for
+--warmup + --reps iterations, `--rounds` times in turn (A B A B: drift falls on both alike);
+images/s = batch x timed iterations / their wall time, from the loop's per-step clock.
 
 Per backbone one subprocess builds the baseline, the paper's fusion and the pooled option and
 times their steps interleaved (round robin; median), so that load from other processes falls on
@@ -118,6 +125,104 @@ def one(backbone: str, variants: list[str], size: tuple[int, int], reps: int, wa
     return out
 
 
+def profile_params(name: str) -> dict:
+    """params.yaml (`params`) or params.yaml with a tools.learning recipe's overrides."""
+    from pipeline.params.all_sections import load_all_params
+    from tools.learning import RECIPES, apply_overrides
+
+    base = load_all_params()
+    if name == "params":
+        return base
+    if name not in RECIPES:
+        raise SystemExit(f"unknown profile {name!r}: params or one of {sorted(RECIPES)}")
+    return apply_overrides(base, RECIPES[name][1])
+
+
+def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
+    """Train `warmup + reps` iterations of a profile into a temp dir; its throughput."""
+    import tempfile
+
+    import torch
+
+    from pipeline import train
+
+    torch.set_num_threads(threads)
+    params = profile_params(name)
+    params["train"] = {**params["train"], "iterations": warmup + reps, "checkpoint_every": 10**6, "log_every": 1}
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        out = train.run(params, models_dir=t / "models", state_dir=t / "state", live_dir=t / "live")
+    times = out.step_times
+    sec = (times[-1] - times[warmup - 1]) / reps if warmup else (times[-1] - times[0]) / max(1, len(times) - 1)
+    tr = params["train"]
+    return {
+        "profile": name,
+        "batch": tr["batch_size"],
+        "input_size": tr["input_size"],
+        "frame": tr["frame"],
+        "pyramid_levels": tr["pyramid_levels"],
+        "fpn_channels": tr["fpn_channels"],
+        "head_depth": tr["head_depth"],
+        "reach": tr["visuomotor"]["reach"],
+        "sec_per_step": sec,
+        "images_per_s": tr["batch_size"] / sec,
+        "peak_rss_GiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2**30,
+    }
+
+
+def run_profiles(a: argparse.Namespace) -> None:
+    import statistics
+
+    import torch
+
+    cap = torch.backends.cpu.get_cpu_capability()
+    print(
+        f"train stage's loop on data/shards: {a.warmup} warm-up + {a.reps} timed iterations per run, "
+        f"{a.rounds} round(s), {a.threads} thread(s), CPU capability {cap}"
+    )
+    runs: dict[str, list[dict]] = {p: [] for p in a.profiles}
+    for r in range(a.rounds):
+        for p in a.profiles:
+            cmd = [sys.executable, "-m", "bench.train_step", "--one-profile", p, "--reps", str(a.reps)]
+            cmd += ["--warmup", str(a.warmup), "--threads", str(a.threads)]
+            res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+            if res.returncode != 0:
+                raise SystemExit(f"profile {p} failed: {res.stderr.strip().splitlines()[-3:]}")
+            row = json.loads(res.stdout.strip().splitlines()[-1])
+            runs[p].append(row)
+            print(f"  round {r + 1} {p:<10} {row['sec_per_step']:.3f} s/step  {row['images_per_s']:.2f} images/s")
+    base = statistics.median(x["images_per_s"] for x in runs[a.profiles[0]])
+    rows = []
+    print(f"{'profile':<10}{'batch':>6}{'input':>10}{'frame':>7}{'s/step':>9}{'img/s':>8}{'x ' + a.profiles[0]:>10}")
+    for p in a.profiles:
+        r0 = runs[p][0]
+        ips = statistics.median(x["images_per_s"] for x in runs[p])
+        row = {
+            **r0,
+            "images_per_s": ips,
+            "sec_per_step": r0["batch"] / ips,
+            "rounds": [x["images_per_s"] for x in runs[p]],
+        }
+        row["ratio_to_baseline"] = ips / base
+        rows.append(row)
+        size = "x".join(map(str, r0["input_size"]))
+        print(
+            f"{p:<10}{r0['batch']:>6}{size:>10}{r0['frame']:>7}{row['sec_per_step']:>9.3f}{ips:>8.2f}"
+            f"{ips / base:>9.2f}x"
+        )
+    figures = {
+        "mode": "profiles",
+        "baseline": a.profiles[0],
+        "cpu_capability": cap,
+        "warmup": a.warmup,
+        "reps": a.reps,
+        "threads": a.threads,
+        "statistic": "median over rounds",
+        "rows": rows,
+    }
+    print(f"wrote {write_figures('train_step', figures, a.json)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backbones", nargs="+", default=["resnet18", "resnet50"])
@@ -133,8 +238,17 @@ def main() -> None:
         metavar="PATH",
         help="where to write the figures (default reports/bench/train_step.json)",
     )
+    ap.add_argument("--profiles", nargs="+", help="params profiles to train side by side (the first is the baseline)")
+    ap.add_argument("--rounds", type=int, default=2, help="with --profiles: runs per profile, in turn")
     ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--one-profile", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.one_profile:
+        print(json.dumps(one_profile(a.one_profile, a.warmup, a.reps, a.threads)))
+        return
+    if a.profiles:
+        run_profiles(a)
+        return
     size = (a.size[0], a.size[1])
     if a.one:
         print(json.dumps(one(a.one, a.variants, size, a.reps, a.warmup, a.threads)))

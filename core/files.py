@@ -108,9 +108,87 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.is_file():  # mkstemp makes it 0600: outputs get the usual permissions
+            os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def make_temp_dir(target: str | os.PathLike) -> Path:
+    """A new temporary folder for the atomic write of the folder `target` (in `temp_dir_for`,
+    named with this process's id so that `remove_stale_temps` removes it once its writer is
+    gone), with the usual permissions (mkdtemp makes it 0700)."""
+    target = Path(target)
+    tmp_root = temp_dir_for(target)
+    remove_stale_temps(tmp_root)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=tmp_root))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    return tmp
+
+
+def replace_dir(tmp: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Put the folder `tmp` in place of the folder `target` (which may not exist): two renames,
+    the old folder first moved aside under a temporary name (removed after, or by
+    `remove_stale_temps` if this process dies in between)."""
+    tmp, target = Path(tmp), Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    trash = None
+    if target.exists():
+        trash = tmp.with_name(f".{target.name}.{os.getpid()}.old_swap.tmp")
+        if trash.exists():
+            shutil.rmtree(trash)
+        os.replace(target, trash)
+    os.replace(tmp, target)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_dir(target: str | os.PathLike, start_from: str | os.PathLike | None = None) -> Iterator[Path]:
+    """Yield a temporary folder that replaces the folder `target` only if the block succeeds;
+    an exception, Ctrl-C or kill leaves `target` as it was. With `start_from` (an existing
+    folder, e.g. `target` itself or a resume state's copy) the temporary folder starts as a copy
+    of it, so that a writer can continue what is there."""
+    tmp = make_temp_dir(target)
+    try:
+        if start_from is not None and Path(start_from).is_dir():
+            shutil.copytree(start_from, tmp, dirs_exist_ok=True)
+        yield tmp
+        replace_dir(tmp, target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def publish_dir(src: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Replace the folder `target` by a copy of the folder `src` at once (a copy into a temporary
+    folder, then replace_dir): an interruption leaves `target` as it was. The train stage logs
+    into its resume state (data/train/live) and publishes the finished curves to metrics/train
+    this way, so that an interrupted or failed run never touches the committed ones."""
+    src = Path(src)
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src}: no such folder to publish")
+    with atomic_dir(target, start_from=src):
+        pass
+
+
+def sweep_stale_temps(start: str | os.PathLike = ".") -> list[Path]:
+    """Remove the temporary files and folders of dead writers in the DVC project's
+    .dvc/tmp/atomic above `start` (nothing outside a DVC project); returns what was removed.
+    Every stage calls it when it starts (core.cli.stage_main)."""
+    here = Path(start).absolute()
+    for folder in (here, *here.parents):
+        if (folder / ".dvc").is_dir():
+            return remove_stale_temps(folder / TEMP_SUBDIR)
+    return []
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

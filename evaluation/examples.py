@@ -2,22 +2,31 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from core.crop import Crop
 from evaluation.inference import Inference
 from evaluation.results import Results
 
 
 def example_pictures(
-    res: Results, inf: Inference, meta: pd.DataFrame, calib_dir: Path, input_size: Sequence[int], example_score: float
+    res: Results,
+    inf: Inference,
+    meta: pd.DataFrame,
+    calib_dir: Path,
+    input_size: Sequence[int],
+    example_score: float,
+    crops: Mapping[str, Crop] | None = None,
+    image_size: Sequence[int] | None = None,
 ) -> list[dict[str, Any]]:
     """The example images with ground truth, detections, the predicted grasp point and the true
-    target centre drawn (points projected with the sample's background calibration)."""
+    target centre drawn (points projected with the sample's background calibration; for a model
+    that sees board crops, `crops` per background and the stored `image_size` they were cut from)."""
     import cv2
 
     from core.camera import read_calibration
@@ -35,8 +44,13 @@ def example_pictures(
         c = calibs[bg]
         grasp_px = target_px = None
         if c is not None:
-            grasp_px = project_board_points(c, ex["grasp_board"], input_size)
-            target_px = project_board_points(c, ex["target_board"], input_size)
+            crop = (crops or {}).get(bg)
+            if crop is not None and image_size is not None:
+                grasp_px = crop.points_to_crop(project_board_points(c, ex["grasp_board"], image_size))
+                target_px = crop.points_to_crop(project_board_points(c, ex["target_board"], image_size))
+            else:
+                grasp_px = project_board_points(c, ex["grasp_board"], input_size)
+                target_px = project_board_points(c, ex["target_board"], input_size)
         d = inf.detections[i]
         gt = inf.ground_truth[i]["boxes"]
         # detections are score-sorted: the best ones above the threshold, at most 2 per block + 2

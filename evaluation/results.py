@@ -274,6 +274,23 @@ def per_background(
     return pd.DataFrame(rows)
 
 
+def background_summaries(table: pd.DataFrame) -> dict[str, dict[str, Any]]:
+    """per_background's rows of one split as metrics.json's {bg: {samples, mse, constant_mse,
+    shuffled_sentence_mse, map50, reach_success_rate, wrong_object_rate}}."""
+    return {
+        str(r.background_id): {
+            "samples": int(r.samples),
+            "mse": float(r.mse),
+            "constant_mse": float(r.constant_mse),
+            "shuffled_sentence_mse": float(r.shuffled_mse),
+            "map50": None if r.map50 is None or pd.isna(r.map50) else float(r.map50),
+            "reach_success_rate": float(r.reach_success),
+            "wrong_object_rate": float(r.wrong_object),
+        }
+        for r in table.itertuples(index=False)
+    }
+
+
 def split_summary(res: Results) -> dict[str, Any]:
     """The headline figures of one evaluated split."""
     m = res.metrics

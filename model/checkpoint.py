@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 from pathlib import Path
@@ -19,6 +20,7 @@ from model.vocab import Tokenizer
 
 FORMAT = "nico-visuomotor/1"
 MODEL_FILE = "model.pt"
+CHECKSUM_KEY = "tensors_sha256"  # SHA-256 of the record's "model" tensors (tensor_checksum), checked on load
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -55,17 +57,54 @@ def save_model(
     save_record(path, model_record(model, config, tokenizer, step, joints))
 
 
+def tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
+    """Hex SHA-256 of a state dict: every tensor's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name]
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name}: not a tensor ({type(t).__name__})")
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def check_checksum(record: dict[str, Any], path: str | os.PathLike, required: bool = True) -> None:
+    """Refuse a record whose "model" tensors do not match the checksum saved with them (a
+    damaged or altered file), with one line naming the file; one without a checksum too when
+    `required` (a file written before checksums existed)."""
+    saved = record.get(CHECKSUM_KEY)
+    if saved is None:
+        if required:
+            raise InputError(path, CHECKSUM_KEY, "missing: written before tensor checksums, or not by save_record")
+        return
+    try:
+        actual = tensor_checksum(record["model"])
+    except (TypeError, KeyError, AttributeError, RuntimeError) as e:
+        raise InputError(path, "model", f"cannot check the tensors: {e}") from e
+    if actual != saved:
+        raise InputError(
+            path,
+            CHECKSUM_KEY,
+            f"the tensors' SHA-256 is {actual[:16]}..., not the saved {str(saved)[:16]}...: the file is "
+            "damaged (restore it, e.g. `dvc checkout`, or retrain)",
+        )
+
+
 def save_record(path: str | os.PathLike, record: dict[str, Any]) -> None:
-    """torch.save to a temporary name, then rename (an interrupted save leaves the old file).
+    """torch.save to a temporary name, then rename (an interrupted save leaves the old file),
+    with the SHA-256 of the record's "model" tensors added (CHECKSUM_KEY), checked on load.
 
     Saved through a file object: torch names the archive's inner folder after a path it is
     given, so saving to the random temporary name made every file's bytes differ."""
+    record = {**record, CHECKSUM_KEY: tensor_checksum(record["model"])}
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         torch.save(record, f)
 
 
 def read_record(path: str | os.PathLike) -> dict[str, Any]:
-    """A record written by save_record, checked for the format tag."""
+    """A record written by save_record, checked for the format tag and the tensors' checksum."""
     path = Path(path)
     try:
         record = torch.load(path, map_location="cpu", weights_only=True)
@@ -76,6 +115,7 @@ def read_record(path: str | os.PathLike) -> dict[str, Any]:
     for key in ("config", "vocab", "class_names", "model", "step"):
         if key not in record:
             raise InputError(path, key, "missing from checkpoint")
+    check_checksum(record, path)
     return record
 
 

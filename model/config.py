@@ -8,8 +8,10 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, cast
 
 from core.blocks import CLASS_NAMES
+from core.crop import BoardRegion
 
 BACKBONES = (
+    "resnet10",
     "resnet18",
     "resnet34",
     "resnet50",
@@ -21,6 +23,7 @@ BACKBONES = (
     "densenet121",
 )
 FUSIONS = ("paper", "pooled", "grounded")
+REACHES = ("regress", "cell")
 NORMS = ("auto", "batch", "frozen", "group")
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
 
@@ -38,6 +41,10 @@ class ModelConfig:
     norm: str = "auto"  # auto: frozen batch norm with pretrained weights, trainable without; group: GroupNorm
     trainable_layers: int = 5  # ResNet stages left trainable (5 = all, as the paper)
     fpn_channels: int = 256
+    pyramid_levels: int = 5  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only (small blocks need no P6/P7)
+    head_depth: int = 4  # conv layers of the classification and regression heads (RetinaNet: 4)
+    crop: bool = False  # the model sees the board crop of each image (core.crop), not the whole image
+    crop_margin: float = 0.02  # metres around the board's squared area inside the crop
     class_names: tuple[str, ...] = CLASS_NAMES
     # Anchors: the original implementation's tuned values (paper.md), strides 8..128 (P3-P7).
     anchor_sizes: tuple[float, ...] = (30, 53, 90, 100, 150)
@@ -57,6 +64,7 @@ class ModelConfig:
     semantic_nodes: int = 4  # dense units per token of the encoded sentence
     hidden: tuple[int, ...] = (900, 900)
     joints: int = 6
+    reach: str = "regress"  # grounded: regress the joints with an MLP, or score the target's grid cell
     fusion: str = "paper"  # paper: every anchor's nodes; pooled: pyramid pooled; grounded: model.grounding
     pooled_size: tuple[int, int] = (9, 16)  # (height, width) per level for fusion=pooled
     teacher_forcing: float = 0.5  # grounded: share of training samples whose joints MLP sees the true target box
@@ -65,6 +73,7 @@ class ModelConfig:
     replay_batch: int = 64  # rows drawn from that memory per step
     camera: bool = False  # the image's camera (intrinsics, board pose) as an input of the joints
     image_size: tuple[int, int] = (990, 540)  # (width, height) of the stored images, where K holds
+    squares: int = 8  # board geometry (the crop, the cell head), for the grounded head's camera rays
     square_size: float = 0.03  # board geometry, for the grounded head's camera rays (metres)
     block_size: float = 0.026
     levels: int = 8
@@ -103,8 +112,18 @@ class ModelConfig:
             raise bad("norm", f"expected one of {NORMS}")
         if not 0 <= self.trainable_layers <= 5:
             raise bad("trainable_layers", "expected 0..5")
-        if len(self.anchor_sizes) != 5:
-            raise bad("anchor_sizes", "expected 5 sizes, one per level P3-P7")
+        if self.pyramid_levels not in (3, 5):
+            raise bad("pyramid_levels", "expected 3 (P3-P5) or 5 (P3-P7)")
+        if len(self.anchor_sizes) != self.pyramid_levels:
+            raise bad("anchor_sizes", f"expected {self.pyramid_levels} sizes, one per pyramid level from P3")
+        if not 1 <= self.head_depth <= 4:
+            raise bad("head_depth", "expected 1..4 conv layers")
+        if self.reach not in REACHES:
+            raise bad("reach", f"expected one of {REACHES}")
+        if self.reach == "cell" and self.fusion != "grounded":
+            raise bad("reach", "the cell head scores cells through the grounded head's camera rays: fusion grounded")
+        if self.reach == "cell" and not self.camera:
+            raise bad("reach", "the cell head needs the camera (visuomotor.camera: true)")
         if not self.anchor_ratios or not self.anchor_scales:
             raise bad("anchor_ratios", "ratios and scales must be non-empty")
         if len(self.class_names) < 1 or len(set(self.class_names)) != len(self.class_names):
@@ -129,6 +148,17 @@ class ModelConfig:
             if getattr(self, key) < 0 or not math.isfinite(getattr(self, key)):
                 raise bad(key, "loss weights must be finite and >= 0")
 
+    def board_region(self) -> BoardRegion | None:
+        """The region the board crop frames (core.crop), or None when the model sees whole images."""
+        if not self.crop:
+            return None
+        return BoardRegion(self.squares * self.square_size, self.levels * self.block_size, self.crop_margin)
+
+    @property
+    def num_cells(self) -> int:
+        """Grid cells of the board (squares x squares x levels): the cell head's classes."""
+        return self.squares * self.squares * self.levels
+
     @property
     def num_classes(self) -> int:
         return len(self.class_names)
@@ -149,7 +179,7 @@ class ModelConfig:
         by 3x3 stride-2 convolutions with padding 1 (ceil halving)."""
         h, w = self.padded_size
         shapes = [(h // s, w // s) for s in (8, 16, 32)]
-        for _ in range(2):
+        for _ in range(self.pyramid_levels - 3):
             ph, pw = shapes[-1]
             shapes.append(((ph + 1) // 2, (pw + 1) // 2))
         return shapes
@@ -176,6 +206,10 @@ def config_from_params(
     image size and the board geometry (`backgrounds.board`)."""
     lang, vm, anchors, loss = train["language"], train["visuomotor"], train["anchors"], train["loss"]
     input_size = cast("tuple[int, int]", tuple(int(v) for v in train["input_size"]))
+    crop = train["frame"] == "board"
+    if crop:
+        # the model's images are crops at input_size: the camera it takes is the crop's
+        image_size = input_size
     sizes = tuple(float(v) for v in anchors["sizes"])
     if anchors["scale_with_input"]:
         # the tuned sizes are pixels of a 990-wide image: keep them the same fraction of the image
@@ -187,6 +221,10 @@ def config_from_params(
         norm=train["norm"],
         trainable_layers=int(train["trainable_layers"]),
         fpn_channels=int(train["fpn_channels"]),
+        pyramid_levels=int(train["pyramid_levels"]),
+        head_depth=int(train["head_depth"]),
+        crop=crop,
+        crop_margin=float(train["crop_margin"]),
         smooth_l1_beta=float(train["smooth_l1_beta"]),
         anchor_sizes=sizes,
         anchor_ratios=tuple(anchors["ratios"]),
@@ -202,6 +240,7 @@ def config_from_params(
         semantic_nodes=int(vm["semantic_nodes"]),
         hidden=tuple(vm["hidden"]),
         fusion=vm["fusion"],
+        reach=vm["reach"],
         pooled_size=tuple(vm["pooled_size"]),
         camera=bool(vm["camera"]),
         teacher_forcing=float(vm["teacher_forcing"]),
@@ -209,6 +248,7 @@ def config_from_params(
         replay=int(vm["replay"]),
         replay_batch=int(vm["replay_batch"]),
         image_size=(int(image_size[0]), int(image_size[1])),
+        squares=int(board["squares"]),
         square_size=float(board["square_size"]),
         block_size=float(board["block_size"]),
         levels=int(board["levels"]),
@@ -219,4 +259,4 @@ def config_from_params(
     )
 
 
-__all__ = ["ModelConfig", "config_from_params", "BACKBONES", "FUSIONS"]
+__all__ = ["ModelConfig", "config_from_params", "BACKBONES", "FUSIONS", "REACHES"]

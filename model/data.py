@@ -36,6 +36,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, default_collate, get_worker_info
 
+from core.crop import BoardRegion, Crop, board_crop
 from core.errors import InputError
 from core.files import file_sha256
 from core.rng import rng_for
@@ -166,9 +167,13 @@ def image_tensor(data: Any, orig_size: tuple[int, int], size: tuple[int, int] | 
     """JPEG bytes -> FloatTensor[3, H, W] in [0, 1] at `size` (W, H) (default: the stored size).
 
     OpenCV decodes (torchvision's decode_jpeg, deprecated in 0.29, was ~0.5 ms faster here)."""
-    chw = torch.from_numpy(decode_image(data, orig_size, size)).permute(2, 0, 1)
+    return image_tensor_of(decode_image(data, orig_size, size))
+
+
+def image_tensor_of(rgb: np.ndarray) -> torch.Tensor:
+    """An RGB uint8 array (H, W, 3) -> FloatTensor[3, H, W] in [0, 1], as image_tensor gives it."""
+    chw = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)
     out = to_float(chw)
-    # an ad-hoc attribute, kept for collate's transport out of a worker (see Batch)
     out._u8 = chw  # type: ignore[attr-defined]
     return out
 
@@ -205,6 +210,7 @@ class ShardDataset(IterableDataset):
         world_size: int | None = None,
         verify: str = "size",
         rows: Sequence[int] | None = None,
+        crop: BoardRegion | None = None,
     ):
         super().__init__()
         if verify not in ("size", "hash"):
@@ -223,9 +229,16 @@ class ShardDataset(IterableDataset):
         # joint_lower/upper: the range joints_norm spans (the training split's min/max, radians)
         lo, hi = joint_range(self.meta, self.files[0])
         self.joint_lower, self.joint_upper = lo.astype(np.float32), hi.astype(np.float32)
-        self.cameras = {bg: camera_vector(c) for bg, c in self.meta.get("cameras", {}).items()}
         self.image_size = cast("tuple[int, int]", tuple(int(v) for v in self.meta["image_size"]))  # stored (W, H)
         self.input_size = self.image_size if input_size is None else (int(input_size[0]), int(input_size[1]))
+        # crop: each image becomes its board crop at input_size (core.crop), and its boxes and
+        # camera with it; the item's `crop` maps boxes back to the stored image
+        self.crops: dict[str, Crop] = {}
+        cams = dict(self.meta.get("cameras", {}))
+        if crop is not None:
+            self.crops = {bg: board_crop(c, self.image_size, crop, self.input_size) for bg, c in cams.items()}
+            cams = {bg: self.crops[bg].camera(c) for bg, c in cams.items()}
+        self.cameras = {bg: camera_vector(c) for bg, c in cams.items()}
         self.tokenizer, self.shuffle, self.seed = tokenizer, bool(shuffle), int(seed)
         self.batch_size, self.shuffle_window = int(batch_size), int(shuffle_window)
         # Row groups as (file index, row group index, first global row, rows).
@@ -339,15 +352,23 @@ class ShardDataset(IterableDataset):
 
     def _item(self, g: dict[str, Any], i: int, k: int) -> dict[str, Any]:
         sid = g["sample_id"][i]
+        bg = g["background_id"][i]
         W, H = self.input_size
-        sx, sy = W / self.image_size[0], H / self.image_size[1]
+        crop = self.crops.get(bg)
+        if self.crops and crop is None:
+            raise InputError(g["_path"], f"sample {sid!r}", f"no camera for background {bg!r} to crop its image by")
+        if crop is None:
+            crop = Crop(0.0, 0.0, W / self.image_size[0], H / self.image_size[1], (W, H))  # the whole image, resized
         try:
-            image = image_tensor(memoryview(g["image"][i].as_buffer()), self.image_size, self.input_size)
+            data = memoryview(g["image"][i].as_buffer())
+            if self.crops:
+                image = image_tensor_of(crop.apply(decode_image(data, self.image_size)))
+            else:
+                image = image_tensor(data, self.image_size, self.input_size)
         except ValueError as e:
             raise InputError(g["_path"], f"row group {g['_gi']} sample {sid!r} image", str(e)) from e
-        scale = np.array([sx, sy, sx, sy], np.float32)
         vis = [(b, c) for b, c, p in zip(g["boxes"][i], g["classes"][i], g["present"][i]) if p]
-        boxes = np.array([b for b, _ in vis], np.float32).reshape(-1, 4) * scale
+        boxes = crop.boxes_to_crop([b for b, _ in vis]).astype(np.float32)
         labels = [self._class_index[c] for _, c in vis]
         sentence = g["sentence"][i]
         item = dict(
@@ -356,7 +377,8 @@ class ShardDataset(IterableDataset):
             labels=torch.tensor(labels, dtype=torch.long),
             joints=torch.tensor(g["joints_norm"][i], dtype=torch.float32),
             joints_rad=torch.tensor(g["joints"][i], dtype=torch.float32),
-            target_box=torch.from_numpy(np.asarray(g["target_box"][i], np.float32) * scale),
+            target_box=torch.from_numpy(crop.boxes_to_crop(g["target_box"][i])[0].astype(np.float32)),
+            crop=torch.from_numpy(crop.as_vector()),
             target_label=self._class_index[g["target_class"][i]],
             target_cell=torch.tensor(g["target_cell"][i], dtype=torch.long),
             sample_id=sid,
@@ -453,6 +475,8 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out._image_float = out["image"]
     for key in ("joints", "joints_rad", "target_box", "target_cell", "camera"):
         out[key] = default_collate([b[key] for b in batch])
+    if "crop" in batch[0]:  # the shard loader's items carry it; hand-made ones need not
+        out["crop"] = default_collate([b["crop"] for b in batch])
     for key in ("target_label", "n_blocks", "variant"):
         out[key] = torch.tensor([b[key] for b in batch], dtype=torch.long)
     for key in ("boxes", "labels", "sample_id", "sentence", "background_id"):

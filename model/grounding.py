@@ -8,12 +8,18 @@ joints.
     geo     = ray through the box centre cut with the 8 block-level planes (board frame, cells),
               the box's metric size at each level, the camera centre   (camera=True)
             | the box in image coordinates                            (camera=False)
-    joints  = sigmoid(MLP([geo, attended features]))       (feature_dim 0: geo alone)
+    joints  = sigmoid(MLP([geo, attended features]))       (feature_dim 0: geo alone)     reach 'regress'
+    cells   = MLP(geo') - |hit_l - c_xy|^2 / 2 sigma^2     (reach 'cell', goes past the paper): logits
+              over the squares x squares x levels grid cells; geo' adds the rays through the box's
+              top and bottom centres, hit_l is the centre ray's cut with level l's plane (in cells)
+    joints  = softmax(cells) @ IK table                    the IK table's normalised joints per cell, so
+                                                            that a right cell gives the label exactly
 
-Loss: MSE on the joints plus the grounding loss, -log of the attention mass on the anchors that
-match the target's box (the shards' `target_box`), so the attention is supervised directly.
-Replay (training only): the MLP also fits `replay_batch` (true target box, camera, joints)
-triples drawn from the last `replay` training samples seen, so that it learns the box-to-joints
+Loss: MSE on the joints (and, reach 'cell', the cross-entropy of the target's cell) plus the
+grounding loss, -log of the attention mass on the anchors that match the target's box (the
+shards' `target_box`), so the attention is supervised directly.
+Replay (training only): the MLP also fits `replay_batch` (true target box, camera, joints, cell)
+rows drawn from the last `replay` training samples seen, so that it learns the box-to-joints
 geometry from many samples per step rather than from the batch's two.
 """
 
@@ -120,6 +126,8 @@ class GroundedReachHead(nn.Module):
         square_size: float = 0.03,
         block_size: float = 0.026,
         levels: int = 8,
+        reach: str = "regress",
+        squares: int = 8,
         teacher_forcing: float = 0.5,
         replay: int = 0,
         replay_batch: int = 64,
@@ -137,14 +145,31 @@ class GroundedReachHead(nn.Module):
         self.sentence = nn.Linear(d_model, d_model)
         self.tower = GroundingTower(in_channels, num_anchors, d_model, tower_layers, norm_layer)
         self.feature = nn.Linear(in_channels, feature_dim) if feature_dim else None
+        self.reach_mode, self.squares = reach, int(squares)
+        n_cells = self.squares * self.squares * levels
         n_geo = levels * 4 + 3 + 4 if camera else 4
+        if reach == "cell":
+            if not camera:
+                raise ValueError("the cell head needs the camera")
+            n_geo += levels * 4  # the rays through the box's top and bottom centres
         layers: list[nn.Module] = []
         width = n_geo + feature_dim
         for units in hidden:
             layers += [nn.Linear(width, units), nn.ReLU()]
             width = units
-        layers += [nn.Linear(width, joints), nn.Sigmoid()]
+        if reach == "cell":
+            layers += [nn.Linear(width, n_cells)]
+        else:
+            layers += [nn.Linear(width, joints), nn.Sigmoid()]
         self.mlp = glorot_(nn.Sequential(*layers))
+        if reach == "cell":
+            # the IK table (normalised joints per cell, grid order x, y, z): set by set_cell_joints
+            self.register_buffer("cell_joints", torch.zeros(n_cells, joints))
+            # the spread (in cells) of the geometric prior: a ray's hit near a cell's centre
+            self.log_sigma = nn.Parameter(torch.tensor(0.4))  # 1.5 cells
+            ij = torch.stack(torch.meshgrid(torch.arange(self.squares), torch.arange(self.squares), indexing="ij"), -1)
+            centres = (ij.float() + 0.5).view(-1, 1, 2).expand(-1, levels, 2).reshape(-1, 2)  # [cells, 2]
+            self.register_buffer("cell_centres", centres, persistent=False)
         glorot_(self.sentence)
         if self.feature is not None:
             glorot_(self.feature)
@@ -172,6 +197,28 @@ class GroundedReachHead(nn.Module):
             i0 += n
         return logits_all, cast(Tensor, out)  # a Tensor: the features hold at least one level
 
+    def _rays(self, camera: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """fx, fy, cx, cy [B] and the camera centre [B, 3] and R^T [B, 3, 3] in the board frame."""
+        fx, fy, ccx, ccy = camera[:, 0], camera[:, 1], camera[:, 2], camera[:, 3]
+        R = camera[:, 4:13].view(-1, 3, 3)
+        t = camera[:, 13:16]
+        Rt = R.transpose(1, 2)
+        centre = -(Rt @ t[..., None])[..., 0]  # camera centre, board frame (m)
+        return torch.stack([fx, fy, ccx, ccy], 1), centre, Rt, t
+
+    def _hits(self, u: Tensor, v: Tensor, camera: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The ray through stored-image pixel (u, v) cut with the level planes: x, y [B, levels]
+        in board squares / levels (0..1 on the board) and the camera depth there."""
+        f, centre, Rt, _ = self._rays(camera)
+        d_cam = torch.stack([(u - f[:, 2]) / f[:, 0], (v - f[:, 3]) / f[:, 1], torch.ones_like(u)], 1)
+        ray = (Rt @ d_cam[..., None])[..., 0]  # direction with unit camera depth
+        z = (torch.arange(self.levels, device=u.device, dtype=u.dtype) + 0.5) * self.block_size
+        dz = torch.where(ray[:, 2:3].abs() < 1e-6, torch.full_like(ray[:, 2:3], -1e-6), ray[:, 2:3])
+        depth = ((z[None] - centre[:, 2:3]) / dz).clamp(0.0, 5.0)  # [B, levels]: camera depth at each plane
+        px = (centre[:, :1] + depth * ray[:, :1]) / self.square_size / self.levels
+        py = (centre[:, 1:2] + depth * ray[:, 1:2]) / self.square_size / self.levels
+        return px, py, depth
+
     def geometry(self, box: Tensor, camera: Tensor | None) -> Tensor:
         """Features of the attended box [B, 4] (x1 y1 x2 y2, input pixels)."""
         sx = self.image_size[0] / self.input_size[0]
@@ -185,23 +232,46 @@ class GroundedReachHead(nn.Module):
             return plain
         if camera is None:
             raise ValueError("this model takes the camera (fx, fy, cx, cy, R, t) of every image")
-        fx, fy, ccx, ccy = camera[:, 0], camera[:, 1], camera[:, 2], camera[:, 3]
-        R = camera[:, 4:13].view(-1, 3, 3)
-        t = camera[:, 13:16]
+        fx, fy = camera[:, 0], camera[:, 1]
         u, v = cx * sx, cy * sy  # stored-image pixels, where K holds
-        d_cam = torch.stack([(u - ccx) / fx, (v - ccy) / fy, torch.ones_like(u)], 1)
-        Rt = R.transpose(1, 2)
-        centre = -(Rt @ t[..., None])[..., 0]  # camera centre, board frame (m)
-        ray = (Rt @ d_cam[..., None])[..., 0]  # direction with unit camera depth
-        z = (torch.arange(self.levels, device=box.device, dtype=box.dtype) + 0.5) * self.block_size
-        dz = torch.where(ray[:, 2:3].abs() < 1e-6, torch.full_like(ray[:, 2:3], -1e-6), ray[:, 2:3])
-        depth = ((z[None] - centre[:, 2:3]) / dz).clamp(0.0, 5.0)  # [B, levels]: camera depth at each plane
-        px = (centre[:, :1] + depth * ray[:, :1]) / self.square_size / self.levels
-        py = (centre[:, 1:2] + depth * ray[:, 1:2]) / self.square_size / self.levels
+        px, py, depth = self._hits(u, v, camera)
+        centre = self._rays(camera)[1]
         mw = bw[:, None] * sx * depth / fx[:, None] / self.block_size
         mh = bh[:, None] * sy * depth / fy[:, None] / self.block_size
         per_level = torch.stack([px, py, mw, mh], 2).flatten(1)
-        return torch.cat([per_level, centre / 0.5, plain], 1)
+        parts = [per_level, centre / 0.5, plain]
+        if self.reach_mode == "cell":
+            for edge in (box[:, 1], box[:, 3]):  # top and bottom centre of the box
+                ex, ey, _ = self._hits(u, edge * sy, camera)
+                parts.append(torch.stack([ex, ey], 2).flatten(1))
+        return torch.cat(parts, 1)
+
+    def set_cell_joints(self, table: Tensor) -> None:
+        """The IK table: normalised joints [cells, joints] in grid order (x, y, z)."""
+        if self.reach_mode != "cell":
+            raise ValueError("set_cell_joints: this head regresses the joints")
+        current = cast(Tensor, self.cell_joints)
+        if tuple(table.shape) != tuple(current.shape):
+            raise ValueError(f"cell table of shape {tuple(table.shape)}, expected {tuple(current.shape)}")
+        current.copy_(table.to(current))
+
+    def cell_logits(self, x: Tensor) -> Tensor:
+        """Logits over the grid cells [B, cells] from the geometry features (reach 'cell')."""
+        n = self.levels
+        px, py = x[:, 0 : 4 * n : 4], x[:, 1 : 4 * n : 4]  # centre ray's hits, 0..1 on the board
+        hit = torch.stack([px, py], 2) * self.levels  # [B, levels, 2] in cells (px is x / (square * levels))
+        # every cell (x, y, z) against the hit at its own level z
+        hit_cells = hit[:, None].expand(-1, self.squares * self.squares, -1, -1).reshape(x.shape[0], -1, 2)
+        # squared distance, capped at 4 cells: far cells all get the same penalty (bounded loss)
+        d2 = ((hit_cells - cast(Tensor, self.cell_centres)[None]) ** 2).sum(-1).clamp(max=16.0)
+        return self.mlp(x) - d2 / (2 * torch.exp(2 * self.log_sigma))
+
+    def outputs(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(normalised joints, cell logits or None) from the features of the MLP."""
+        if self.reach_mode != "cell":
+            return self.mlp(x), None
+        cells = self.cell_logits(x)
+        return cells.softmax(1) @ cast(Tensor, self.cell_joints), cells
 
     def forward(
         self,
@@ -211,8 +281,9 @@ class GroundedReachHead(nn.Module):
         boxes: Tensor,
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """(normalised joints [B, joints], grounding logits [B, N]); boxes [B, N, 4] per anchor.
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """(normalised joints [B, joints], grounding logits [B, N], cell logits [B, cells] or None);
+        boxes [B, N, 4] per anchor.
 
         Training with target_boxes: each sample's attended box is replaced by its true target box
         with probability `teacher_forcing`, so that the joints MLP learns the geometry from clean
@@ -226,22 +297,32 @@ class GroundedReachHead(nn.Module):
         x = self.geometry(box, camera)
         if self.feature is not None:
             x = torch.cat([x, self.feature(feats)], 1)
-        return self.mlp(x), logits
+        joints, cells = self.outputs(x)
+        return joints, logits, cells
 
-    def replay_loss(self, target_boxes: Tensor, camera: Tensor | None, joints: Tensor) -> Tensor | None:
-        """Remember this batch's (true box, camera, joints); MSE of the MLP on `replay_batch` rows
-        drawn from the memory (None when replay is off)."""
+    def replay_loss(
+        self, target_boxes: Tensor, camera: Tensor | None, joints: Tensor, cells: Tensor | None = None
+    ) -> Tensor | None:
+        """Remember this batch's (true box, camera, joints, cell); MSE of the MLP (reach 'cell':
+        plus the cells' cross-entropy) on `replay_batch` rows drawn from the memory (None when
+        replay is off)."""
         if not self.replay:
             return None
         cam = camera if camera is not None else torch.zeros(len(joints), 16, device=joints.device)
-        rows = torch.cat([target_boxes.detach().float(), cam.detach().float(), joints.detach().float()], 1)
+        cell = cells if cells is not None else torch.zeros(len(joints), device=joints.device)
+        rows = torch.cat(
+            [target_boxes.detach().float(), cam.detach().float(), joints.detach().float(), cell[:, None].float()], 1
+        )
         self._memory.append(rows)
         memory = torch.cat(self._memory)[-self.replay :]
         self._memory = [memory]
         pick = torch.randint(0, len(memory), (self.replay_batch,), device=memory.device)
         m = memory[pick]
-        pred = self.mlp(self.geometry(m[:, :4], m[:, 4:20] if camera is not None else None))
-        return F.mse_loss(pred, m[:, 20:])
+        pred, logits = self.outputs(self.geometry(m[:, :4], m[:, 4:20] if camera is not None else None))
+        loss = F.mse_loss(pred, m[:, 20:-1])
+        if logits is not None:
+            loss = loss + F.cross_entropy(logits, m[:, -1].long())
+        return loss
 
     @staticmethod
     def grounding_loss(logits: Tensor, anchors: list[Tensor], target_boxes: Tensor, iou: float = 0.4) -> Tensor:
@@ -255,6 +336,11 @@ class GroundedReachHead(nn.Module):
                 pos = overlap >= overlap.max()
             losses.append(torch.logsumexp(lg, 0) - torch.logsumexp(lg[pos], 0))
         return torch.stack(losses).mean()
+
+    @staticmethod
+    def cell_loss(cell_logits: Tensor, cells: Tensor) -> Tensor:
+        """Cross-entropy of the target's cell index (x * squares * levels + y * levels + z)."""
+        return F.cross_entropy(cell_logits, cells)
 
     @staticmethod
     def compute_loss(joints_pred: Tensor, joints_true: Tensor) -> Tensor:

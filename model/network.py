@@ -18,7 +18,7 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead, RetinaNetRegressionHead
 from torchvision.ops import boxes as box_ops
-from torchvision.ops.feature_pyramid_network import LastLevelP6P7
+from torchvision.ops.feature_pyramid_network import ExtraFPNBlock, LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from core.errors import InputError
@@ -27,7 +27,18 @@ from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
 from model.visuomotor import VisuomotorHead
 
-RESNETS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
+RESNETS = ("resnet10", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
+# resnet10: torchvision's ResNet with one BasicBlock per stage (no torchvision weights: from scratch)
+RESNET_LAYERS = {"resnet10": [1, 1, 1, 1]}
+
+
+def resnet(name: str, **kwargs: Any) -> nn.Module:
+    """A torchvision ResNet by name, random weights (resnet10 from torchvision's ResNet class)."""
+    if name in RESNET_LAYERS:
+        from torchvision.models.resnet import BasicBlock, ResNet
+
+        return ResNet(BasicBlock, RESNET_LAYERS[name], **kwargs)
+    return getattr(torchvision.models, name)(weights=None, **kwargs)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,6 +99,18 @@ def _last_block_per_stride(features: nn.Sequential, strides: Sequence[int]) -> d
     return {found[s][0]: (str(i), found[s][1]) for i, s in enumerate(strides)}
 
 
+class NoExtraLevels(ExtraFPNBlock):
+    """No levels above P5: the pyramid is P3-P5 (blocks are far smaller than P6/P7's anchors)."""
+
+    def forward(self, results, x, names):
+        return results, names
+
+
+def extra_levels(levels: int, in_channels: int, out_channels: int) -> ExtraFPNBlock:
+    """P6 and P7 from C5 (RetinaNet) for 5 levels, none for 3."""
+    return LastLevelP6P7(in_channels, out_channels) if levels == 5 else NoExtraLevels()
+
+
 GROUPS = 32  # GroupNorm groups (Wu & He 2018's default)
 
 
@@ -111,10 +134,11 @@ def build_backbone(
     trainable_layers: int = 5,
     pretrained: str | os.PathLike | None = None,
     out_channels: int = 256,
+    levels: int = 5,
 ) -> BackboneWithFPN:
     """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
-    (random init). norm 'auto': frozen BN with pretrained weights, trainable BN without;
+    (random init). `levels` 3 gives P3-P5 only. norm 'auto': frozen BN with pretrained weights, trainable BN without;
     'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch)."""
     if norm == "auto":
         norm = "frozen" if pretrained else "batch"
@@ -122,7 +146,7 @@ def build_backbone(
         raise ValueError(f"norm 'group' is available for ResNet backbones, not {name!r}")
     if name in RESNETS:
         kwargs = {"norm_layer": group_norm} if norm == "group" else {}
-        net = getattr(torchvision.models, name)(weights=None, **kwargs)
+        net = resnet(name, **kwargs)
         if pretrained:
             load_pretrained(net, pretrained)
         if norm == "frozen":
@@ -135,14 +159,14 @@ def build_backbone(
         for pname, p in net.named_parameters():
             if not any(pname.startswith(layer) for layer in train):
                 p.requires_grad_(False)
-        c3 = net.layer2[-1].conv1.in_channels
+        c3 = 128 * type(net.layer2[-1]).expansion  # layer2 (C3) of every torchvision ResNet
         channels = [c3, 2 * c3, 4 * c3]
         return BackboneWithFPN(
             net,
             {"layer2": "0", "layer3": "1", "layer4": "2"},
             channels,
             out_channels,
-            extra_blocks=LastLevelP6P7(channels[-1], out_channels),
+            extra_blocks=extra_levels(levels, channels[-1], out_channels),
             norm_layer=group_norm if norm == "group" else None,
         )
     if name.startswith("mobilenet") or name == "densenet121":
@@ -158,13 +182,18 @@ def build_backbone(
         return_layers = {k: v[0] for k, v in returned.items()}
         channels = [v[1] for v in returned.values()]
         return BackboneWithFPN(
-            features, return_layers, channels, out_channels, extra_blocks=LastLevelP6P7(channels[-1], out_channels)
+            features,
+            return_layers,
+            channels,
+            out_channels,
+            extra_blocks=extra_levels(levels, channels[-1], out_channels),
         )
     raise ValueError(f"unknown backbone {name!r}")
 
 
 def build_anchor_generator(sizes: Sequence[float], ratios: Sequence[float], scales: Sequence[float]) -> AnchorGenerator:
-    """torchvision's generator with len(ratios) x len(scales) anchors per location on P3-P7."""
+    """torchvision's generator with len(ratios) x len(scales) anchors per location, one size per
+    pyramid level from P3."""
     return AnchorGenerator(
         sizes=tuple(tuple(float(s) * float(k) for k in scales) for s in sizes),
         aspect_ratios=(tuple(float(r) for r in ratios),) * len(sizes),
@@ -196,6 +225,9 @@ def build_head(config: ModelConfig) -> RetinaNetHead:
     head.regression_head = SmoothL1RegressionHead(
         config.fpn_channels, config.anchors_per_location, config.smooth_l1_beta, norm_layer
     )
+    if config.head_depth < 4:  # torchvision builds 4 conv layers; keep the first head_depth
+        for sub in (head.classification_head, head.regression_head):
+            sub.conv = nn.Sequential(*list(sub.conv)[: config.head_depth])
     return head
 
 
@@ -295,12 +327,13 @@ class VisuomotorRetinaNet(RetinaNet):
         token_mask: Tensor,
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor | None]:
-        """(normalised joints, grounding logits or None) from the pyramid and the sentence: the
-        visuomotor head on its own, so that one image's features serve several sentences."""
+    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """(normalised joints, grounding logits or None, cell logits or None) from the pyramid and
+        the sentence: the visuomotor head on its own, so that one image's features serve several
+        sentences."""
         encoding, mask = self.language(tokens, token_mask)
         if not self.grounded:
-            return self.visuomotor(features, encoding, mask, camera), None
+            return self.visuomotor(features, encoding, mask, camera), None, None
         if anchors is None:
             raise ValueError("the grounded head needs the anchors")
         if self.loss_weights.reg > 0 and regression is not None:
@@ -321,6 +354,7 @@ class VisuomotorRetinaNet(RetinaNet):
         target_boxes: Tensor | None = None,
         alt_tokens: Tensor | None = None,
         alt_mask: Tensor | None = None,
+        target_cells: Tensor | None = None,
     ):
         """Training: (losses, joints). Eval: (detections, joints) or, with alt_tokens, (detections,
         joints, joints for alt_tokens) from the same image features (the shuffled-sentence control)."""
@@ -365,20 +399,26 @@ class VisuomotorRetinaNet(RetinaNet):
             joints_pred = None
             if reach:
                 assert tokens is not None and token_mask is not None and joints is not None  # checked and set above
-                joints_pred, logits = self.reach(
+                joints_pred, logits, cell_logits = self.reach(
                     features, anchors, outputs.get("bbox_regression"), tokens, token_mask, camera, target_boxes
                 )
                 losses["vis"] = self.visuomotor.compute_loss(joints_pred, joints)
+                if cell_logits is not None:
+                    if target_cells is None:
+                        raise ValueError("training the cell head needs target_cells")
+                    losses["cell"] = GroundedReachHead.cell_loss(cell_logits, target_cells)
                 if logits is not None and w.ground > 0:
                     # logits come from the grounded head only, which gets anchors; target_boxes checked above
                     assert anchors is not None and target_boxes is not None
                     grounded = cast(GroundedReachHead, self.visuomotor)
                     losses["ground"] = grounded.grounding_loss(logits, anchors, target_boxes)
                 if self.grounded and target_boxes is not None:
-                    replay = cast(GroundedReachHead, self.visuomotor).replay_loss(target_boxes, camera, joints)
+                    replay = cast(GroundedReachHead, self.visuomotor).replay_loss(
+                        target_boxes, camera, joints, target_cells
+                    )
                     if replay is not None:
                         losses["replay"] = replay
-            weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis}
+            weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis, "cell": w.vis}
             # a Tensor, not sum()'s start 0: at least one task is on (set_loss_weights)
             losses["total"] = cast(Tensor, sum(weight[k] * v for k, v in losses.items()))
             return losses, joints_pred
@@ -387,10 +427,12 @@ class VisuomotorRetinaNet(RetinaNet):
         joints_pred = joints_alt = None
         if reach:
             assert tokens is not None and token_mask is not None  # eval: reach means tokens were given
-            joints_pred, _ = self.reach(features, anchors, head_outputs["bbox_regression"], tokens, token_mask, camera)
+            joints_pred, _, _ = self.reach(
+                features, anchors, head_outputs["bbox_regression"], tokens, token_mask, camera
+            )
             if alt_tokens is not None:
                 alt_mask = alt_tokens != 0 if alt_mask is None else alt_mask
-                joints_alt, _ = self.reach(
+                joints_alt, _, _ = self.reach(
                     features, anchors, head_outputs["bbox_regression"], alt_tokens, alt_mask, camera
                 )
         per_level = [x.size(2) * x.size(3) * self.anchor_generator.num_anchors_per_location()[0] for x in features]
@@ -406,7 +448,9 @@ class VisuomotorRetinaNet(RetinaNet):
 
 def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None) -> VisuomotorRetinaNet:
     """The model of `config`; `pretrained` is an optional torchvision backbone state dict."""
-    backbone = build_backbone(config.backbone, config.norm, config.trainable_layers, pretrained, config.fpn_channels)
+    backbone = build_backbone(
+        config.backbone, config.norm, config.trainable_layers, pretrained, config.fpn_channels, config.pyramid_levels
+    )
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
     a = config.anchors_per_location
     head = build_head(config)
@@ -424,6 +468,8 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             hidden=config.hidden,
             joints=config.joints,
             camera=config.camera,
+            reach=config.reach,
+            squares=config.squares,
             square_size=config.square_size,
             block_size=config.block_size,
             levels=config.levels,
@@ -474,7 +520,9 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
 
 def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
     """A plain torchvision RetinaNet with the same backbone, anchors and input size (benchmarks)."""
-    backbone = build_backbone(config.backbone, config.norm, config.trainable_layers, None, config.fpn_channels)
+    backbone = build_backbone(
+        config.backbone, config.norm, config.trainable_layers, None, config.fpn_channels, config.pyramid_levels
+    )
     anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
     head = build_head(config)
     w, h = config.input_size

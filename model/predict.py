@@ -21,6 +21,7 @@ import torch
 
 from core.blocks import COLOUR_WORDS, SHAPE_WORDS
 from core.camera import board_to_camera, project, scale_intrinsics
+from core.crop import Crop, board_crop
 from core.errors import InputError
 from core.joints import denormalise
 
@@ -212,22 +213,35 @@ def predict(
         raise ValueError("empty sentence")
     if n > model.config.max_tokens:
         raise ValueError(f"the sentence has {n} words; the model takes at most {model.config.max_tokens}")
+    from model.data import camera_vector, image_tensor_of
+
     W, H = model.config.input_size
-    x = to_input(image_rgb, (W, H)).to(device)
     tokens, mask = encode(model.tokenizer, [text])
     camera = None
-    if getattr(model.config, "camera", False):
+    region = model.config.board_region()
+    if region is not None:
+        # the board crop of this image, as the shard loader cuts it (core.crop)
         if calibration is None:
-            raise ValueError("this model takes the camera of the image: pass its calibration (--calibration)")
-        from model.data import camera_vector
-
-        cam = camera_vector(scaled_camera(calibration, model.config.image_size))
-        camera = torch.from_numpy(cam)[None].to(device)
+            raise ValueError("this model sees the board crop of an image: pass its calibration (--calibration)")
+        if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+            raise ValueError(f"expected an RGB image (H, W, 3), got shape {image_rgb.shape}")
+        size = (image_rgb.shape[1], image_rgb.shape[0])
+        full = scaled_camera(calibration, size)
+        crop = board_crop(full, size, region, (W, H))
+        x = image_tensor_of(crop.apply(image_rgb)).to(device)
+        camera = torch.from_numpy(camera_vector(crop.camera(full)))[None].to(device)
+    else:
+        x = to_input(image_rgb, (W, H)).to(device)
+        crop = Crop(0.0, 0.0, W / image_rgb.shape[1], H / image_rgb.shape[0], (W, H))
+        if getattr(model.config, "camera", False):
+            if calibration is None:
+                raise ValueError("this model takes the camera of the image: pass its calibration (--calibration)")
+            cam = camera_vector(scaled_camera(calibration, model.config.image_size))
+            camera = torch.from_numpy(cam)[None].to(device)
     dets, joints = model([x], tokens.to(device), mask.to(device), camera=camera)
     d = dets[0]
     keep = d["scores"] >= score_threshold
-    sx, sy = image_rgb.shape[1] / W, image_rgb.shape[0] / H
-    boxes = d["boxes"][keep].cpu().numpy().astype(float) * np.array([sx, sy, sx, sy])
+    boxes = crop.boxes_from_crop(d["boxes"][keep].cpu().numpy().astype(float))
     qn = joints[0].cpu().numpy().astype(float)
     lim = joint_limits_of(model)
     if lim is None:

@@ -26,15 +26,24 @@ import pandas as pd
 
 from core.board import Board
 from core.cli import stage_main
-from core.errors import InputError
+from core.errors import InputError, quote
 from core.files import write_json
 from core.log import Stopwatch, get_logger
+from core.params import ParamsError
 from core.rng import rng_for
+from evaluation.devices import device_problem
 from evaluation.examples import example_pictures
 from evaluation.inference import pick_device, run_inference
 from evaluation.inputs import actual_targets, block_cells, check_sentences, read_layout_cells, read_split_meta
 from evaluation.params import EvalParams
-from evaluation.results import compute_results, distribution_counts, json_safe, per_background, split_summary
+from evaluation.results import (
+    background_summaries,
+    compute_results,
+    distribution_counts,
+    json_safe,
+    per_background,
+    split_summary,
+)
 from model import metrics as M
 from pipeline.params import backgrounds as backgrounds_params
 from pipeline.params import evaluate as evaluate_params
@@ -63,6 +72,9 @@ def run(
     log = get_logger(STAGE)
     clock = Stopwatch()
     ep = EvalParams.from_params(params)
+    problem = device_problem(ep.device)
+    if problem:
+        raise ParamsError("evaluate.device", f"{quote(ep.device)}: {problem}; set auto or cpu")
     seed = int(params["seed"])
     board = Board.from_params(params["backgrounds"]["board"])
     target_mode = str(params["ik"]["target"])
@@ -95,7 +107,13 @@ def run(
         )
     rows = range(len(meta)) if len(meta) < n_all else None
     dataset = ShardDataset(
-        shard_dir, "val", input_size=cfg.input_size, tokenizer=model.tokenizer, shuffle=False, rows=rows
+        shard_dir,
+        "val",
+        input_size=cfg.input_size,
+        tokenizer=model.tokenizer,
+        shuffle=False,
+        rows=rows,
+        crop=cfg.board_region(),
     )
     if tuple(dataset.class_names) != tuple(model.class_names):
         raise InputError(
@@ -199,7 +217,9 @@ def run(
         ep.iou_threshold,
         context,
     )
-    res.examples = example_pictures(res, inf, meta, calib_dir, cfg.input_size, ep.example_score)
+    res.examples = example_pictures(
+        res, inf, meta, calib_dir, cfg.input_size, ep.example_score, dataset.crops, dataset.image_size
+    )
     n_classes = len(model.class_names)
     tables = [per_background("val", inf, res, meta, cells, train_mean, n_classes, ep.iou_threshold)]
     if ep.train_samples:
@@ -211,6 +231,7 @@ def run(
             tokenizer=model.tokenizer,
             shuffle=False,
             rows=range(len(tmeta)),
+            crop=cfg.board_region(),
         )
         tsent = tmeta["sentence"].tolist()
         check_sentences(tsent, tmeta["sample_id"].tolist(), cfg.max_tokens, shard_dir / "train")
@@ -246,6 +267,7 @@ def run(
         tables.append(per_background("train", tinf, tres, tmeta, tcells, train_mean, n_classes, ep.iou_threshold))
     res.tables["per_background"] = pd.concat(tables, ignore_index=True)
     res.metrics["val_split"] = split_summary(res)
+    res.metrics["val_per_background"] = background_summaries(tables[0])
     res.metrics["evaluated"] = {
         "val_samples": len(meta),
         "val_samples_in_split": n_all,

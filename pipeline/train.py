@@ -18,11 +18,16 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from core import joints
 from core.cli import stage_main
+from core.crop import BoardRegion
 from core.errors import InputError
+from core.files import publish_dir
 from core.log import get_logger
+from datagen.shards.inputs import load_grid_labels
 from model.config import config_from_params
 from model.training.distributed import init_distributed
 from model.training.loop import STAGE, Outcome, build_tokenizer, train
@@ -38,6 +43,7 @@ def run(
     models_dir: Path = Path("models"),
     state_dir: Path = Path("data/train"),
     live_dir: Path = Path("metrics/train"),
+    ik_grid: Path = Path("data/ik/grid.parquet"),
 ) -> Outcome:
     """The stage: vocabulary from the train sentences, ShardDataset, train()."""
     from core.shards import read_manifest
@@ -61,6 +67,9 @@ def run(
         seed=tp.seed,
         batch_size=tp.batch_size,
         rows=rows,
+        crop=BoardRegion.from_board(board, float(train_params["crop_margin"]))
+        if train_params["frame"] == "board"
+        else None,
     )
     if rows is not None and d.main:
         log.info(f"train.samples {tp.samples}: the first {len(rows)} of the {n_train} training samples")
@@ -75,11 +84,34 @@ def run(
             f"vocabulary of {len(tokenizer)} words; {tp.iterations} iterations, batch {tp.batch_size} "
             f"per process, {d.world} process(es)"
         )
+    cells = None
+    if config.reach == "cell":
+        cells = cell_table(ik_grid, config.squares, config.levels, dataset.joint_lower, dataset.joint_upper)
+        if d.main:
+            log.info(f"cell head: the IK table of {ik_grid} ({len(cells)} cells) as its outputs")
+    live_work = state_dir / "live"  # dvclive logs into the resume state; live_dir is replaced only on success
     try:
-        return train(config, tokenizer, dataset, collate, tp, models_dir, state_dir, live_dir, data_id, d, log)
+        outcome = train(
+            config, tokenizer, dataset, collate, tp, models_dir, state_dir, live_work, data_id, d, log, cells
+        )
     finally:
         if d.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
+    if d.main:
+        publish_dir(live_work, live_dir)
+        log.info(f"published the training curves of {live_work} to {live_dir}")
+    return outcome
+
+
+def cell_table(path: Path, squares: int, levels: int, lower: np.ndarray, upper: np.ndarray) -> torch.Tensor:
+    """The IK table's final-step joints per grid cell (x, y, z order), normalised as the shards'."""
+    labels = load_grid_labels(path)
+    cells = [(x, y, z) for x in range(squares) for y in range(squares) for z in range(levels)]
+    missing = [c for c in cells if c not in labels]
+    if missing:
+        raise InputError(path, f"cell {missing[0]}", f"missing ({len(missing)} of {len(cells)} cells)")
+    q = np.stack([labels[c][0] for c in cells])
+    return torch.from_numpy(joints.normalise(q, lower, upper).astype(np.float32))
 
 
 def main() -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import shutil
 import sys
 from collections.abc import Mapping
@@ -37,28 +38,91 @@ OUT = Path("reports/learning")
 WORK = Path("data/learning")
 
 SHORT_EVAL = {"evaluate.max_samples": 600, "evaluate.train_samples": 300}  # the short probes' evaluation
+# The CPU profile before issue 19 (landed at ef8b601): the whole image at 496 x 272, P3-P7 with the
+# paper's anchors scaled, FPN 128, 4-layer heads, batch 2, the grounded head regressing the joints.
+CPU_V1: dict[str, Any] = {
+    "train.frame": "image",
+    "train.input_size": [496, 272],
+    "train.pyramid_levels": 5,
+    "train.head_depth": 4,
+    "train.fpn_channels": 128,
+    "train.batch_size": 2,
+    "train.iterations": 3600,
+    "train.anchors.sizes": [30, 53, 90, 100, 150],
+    "train.anchors.ratios": [0.5, 1.0, 1.5],
+    "train.anchors.scales": [1.0, 1.26, 1.587],
+    "train.anchors.scale_with_input": True,
+    "train.optimizer.lr": 2.0e-4,
+    "train.warmup": 200,
+    "train.visuomotor.reach": "regress",
+}
 # name -> (what changes against params.yaml, overrides as dotted keys)
+# Issue 19's candidates, each the board crop + cell head at ~10 minutes of training here
+R18_384: dict[str, Any] = {
+    "train.backbone": "resnet18",
+    "train.input_size": [384, 224],
+    "train.fpn_channels": 96,
+    "train.head_depth": 2,
+    "train.anchors.sizes": [12, 24, 48],
+}
+R10_320: dict[str, Any] = {
+    "train.backbone": "resnet10",
+    "train.input_size": [320, 192],
+    "train.fpn_channels": 64,
+    "train.head_depth": 2,
+    "train.anchors.sizes": [10, 20, 40],
+}
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
+    "r18-384-short": (
+        "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
+        {**R18_384, "train.iterations": 330, "train.warmup": 50, "train.visuomotor.replay_batch": 64, **SHORT_EVAL},
+    ),
+    "r10-320-regress-short": (
+        "r10-320-short with the grounded head regressing the joints (reach: regress) instead of the cell head",
+        {**R10_320, "train.visuomotor.reach": "regress", "train.iterations": 750, "train.warmup": 50, **SHORT_EVAL},
+    ),
+    "r10-320-paper-head-short": (
+        "r10-320-short with the paper's visuomotor head (visual + semantic nodes, 900-900 sigmoid MLP, "
+        "no grounding, no camera)",
+        {
+            **R10_320,
+            "train.visuomotor.fusion": "paper",
+            "train.visuomotor.reach": "regress",
+            "train.visuomotor.camera": False,
+            "train.visuomotor.hidden": [900, 900],
+            "train.loss.ground": 0.0,
+            "train.iterations": 750,
+            "train.warmup": 50,
+            **SHORT_EVAL,
+        },
+    ),
+    "r10-320-short": (
+        "board crop 320 x 192, resnet10, FPN 64, 2-layer heads, P3-P5, batch 8, cell head; 750 iterations (~10 min)",
+        {**R10_320, "train.iterations": 750, "train.warmup": 50, "train.visuomotor.replay_batch": 64, **SHORT_EVAL},
+    ),
+    "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "fit500": (
-        "params.yaml's recipe on the first 500 training samples only (the fitting milestone)",
+        "params.yaml's recipe on the first 500 training samples only (the fitting milestone; reach etc. of "
+        "the `train` columns are on those 500)",
         {"train.samples": 500},
     ),
     "grounded-camera-1000": (
-        "params.yaml's recipe, 1000 iterations (13 min)",
-        {"train.iterations": 1000, "train.warmup": 100, **SHORT_EVAL},
+        "the CPU profile before issue 19 (cpu-v1), 1000 iterations (13 min)",
+        {**CPU_V1, "train.iterations": 1000, "train.warmup": 100, **SHORT_EVAL},
     ),
     "grounded-camera-short": (
-        "params.yaml's recipe (grounded fusion + camera), 300 iterations",
-        {"train.iterations": 300, "train.warmup": 60, **SHORT_EVAL},
+        "cpu-v1 (grounded fusion + camera), 300 iterations",
+        {**CPU_V1, "train.iterations": 300, "train.warmup": 60, **SHORT_EVAL},
     ),
     "grounded-nocamera-short": (
-        "grounded fusion without the camera input, 300 iterations",
-        {"train.iterations": 300, "train.warmup": 60, "train.visuomotor.camera": False, **SHORT_EVAL},
+        "cpu-v1's grounded fusion without the camera input, 300 iterations",
+        {**CPU_V1, "train.iterations": 300, "train.warmup": 60, "train.visuomotor.camera": False, **SHORT_EVAL},
     ),
     "pooled-paper-head-short": (
         "the paper's visuomotor head (visual + semantic nodes, 900-900 sigmoid MLP, pyramid "
-        "pooled) with the CPU recipe's backbone and optimiser, 300 iterations",
+        "pooled) with cpu-v1's backbone and optimiser, 300 iterations",
         {
+            **CPU_V1,
             "train.iterations": 300,
             "train.warmup": 60,
             "train.visuomotor.fusion": "pooled",
@@ -70,8 +134,9 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "paper-recipe-short": (
         "the paper's optimisation (Adam 1e-5, batch 1, BN, plateau, anchors not scaled, "
-        "paper head pooled) at the CPU size, 300 iterations",
+        "paper head pooled) at cpu-v1's size, 300 iterations",
         {
+            **CPU_V1,
             "train.iterations": 300,
             "train.batch_size": 1,
             "train.norm": "auto",
@@ -166,11 +231,29 @@ def record(
         "train_seconds": train_seconds,
         "eval_seconds": eval_seconds,
         "figures": headline(metrics),
+        "cpu": cpu_name(),
         "context": metrics.get("context", {}),
         "evaluated": metrics.get("evaluated", {}),
     }
     write_json(out / "summary.json", summary)
     return out
+
+
+def cpu_name() -> str:
+    """The machine a wall time was measured on: the CPU's model and torch's kernel level."""
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model} ({torch.backends.cpu.get_cpu_capability()}, {os.cpu_count()} cores)"
 
 
 def run_recipe(name: str, base: Mapping[str, Any]) -> Path:
@@ -222,15 +305,19 @@ def write_report(out_dir: Path = OUT) -> Path:
         "replaced by another sample's, over the model's own (1 = the sentence is ignored). "
         "Wall times on the 2-core CPU of this machine, shared with other work while measured.",
         "",
-        "| recipe | what changed | iterations | train wall | val samples | val MSE | x const | shuffled / model "
-        "| mAP@0.5 | reach | wrong obj. | train MSE | train x const | train shuffled / model | train mAP |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| recipe | what changed | iterations | images seen | images/s | train wall | CPU | val samples | val MSE "
+        "| x const | shuffled / model | mAP@0.5 | reach | wrong obj. | train MSE | train x const "
+        "| train shuffled / model | train mAP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         v, t = r["figures"]["val"], r["figures"].get("train", {})
         wall = r.get("train_seconds")
+        seen = int(r["step"]) * int(r["train"]["batch_size"])
+        rate = "–" if not wall else f"{seen / wall:.2f}"
         lines.append(
-            f"| {r['recipe']} | {r['what']} | {r['step']} | {'–' if wall is None else f'{wall / 60:.1f} min'} | "
+            f"| {r['recipe']} | {r['what']} | {r['step']} | {seen} | {rate} | "
+            f"{'–' if wall is None else f'{wall / 60:.1f} min'} | {r.get('cpu', '–')} | "
             f"{v['samples']} | {_f(v['mse'])} | {_ratio(v['mse'], v['constant_mse'])} | "
             f"{_ratio(v['shuffled_sentence_mse'], v['mse'])} | {_f(v['map50'], '.3f')} | "
             f"{_f(v['reach_success_rate'], '.3f')} | {_f(v['wrong_object_rate'], '.3f')} | {_f(t.get('mse'))} | "
@@ -244,14 +331,21 @@ def write_report(out_dir: Path = OUT) -> Path:
             "Reference, perfect grounding (`python -m bench.geometry_oracle`): the head's joints MLP fed the "
             "TRUE target box of every sample, trained on the training backgrounds (metadata only, no images):",
             "",
-            "| MLP input | val MSE | x const | train x const | per val background (x const) |",
-            "|---|---|---|---|---|",
+            "| head | MLP input | frame | val MSE | x const | train x const | reach | median distance | cell accuracy "
+            "| per val background (x const) | per val background (reach) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for o in json.loads(oracle.read_text()):
+            reach = o.get("per_background_reach_success", {})
             lines.append(
-                f"| true box {'+ camera rays' if o['camera'] else 'alone'} ({o['steps']} steps of {o['batch']}) | "
+                f"| {o.get('head', 'regress')} | true box {'+ camera rays' if o['camera'] else 'alone'} "
+                f"({o['steps']} steps of {o['batch']}) | {o.get('frame', 'image')} | "
                 f"{o['val_mse']:.4f} | {o['val_ratio']:.3f} | {o['train_mse'] / o['train_constant_mse']:.3f} | "
+                f"{_f(o.get('val_reach_success'), '.3f')} | {_f(o.get('val_median_distance_mm'), '.1f')} mm | "
+                f"{_f(o.get('val_cell_accuracy'), '.3f')} | "
                 + ", ".join(f"{k} {v:.3f}" for k, v in o["per_background"].items())
+                + " | "
+                + ", ".join(f"{k} {v:.2f}" for k, v in reach.items())
                 + " |"
             )
     lines += [
@@ -300,23 +394,28 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = ("vis", "ground", "cls", "reg")
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4))
+    keys = ("vis", "cell", "ground", "cls", "reg")
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6))
+    colours = plt.get_cmap("tab20").colors
     drawn = False
-    for r in runs:
+    handles: dict[str, Any] = {}
+    for i, r in enumerate(runs):  # a recipe keeps its colour in every panel
+        colour = colours[i % len(colours)]
         for ax, k in zip(axes, keys):
             tsv = OUT / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
             if tsv.exists():
                 df = pd.read_csv(tsv, sep="\t")
-                ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2)
+                (line,) = ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2, color=colour)
+                handles.setdefault(r["recipe"], line)
                 drawn = True
+    titles = {"vis": "joints MSE", "cell": "cell cross-entropy", "ground": "grounding loss"}
     for ax, k in zip(axes, keys):
-        ax.set_title({"vis": "joints MSE", "ground": "grounding loss", "cls": "focal loss", "reg": "smooth L1"}[k])
+        ax.set_title({**titles, "cls": "focal loss", "reg": "smooth L1"}[k])
         ax.set_xlabel("iteration")
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(5, max(1, len(handles))), fontsize=7)
+    fig.tight_layout(rect=(0, 0.06 + 0.03 * (len(handles) // 5), 1, 1))
     if not drawn:
         plt.close(fig)
         return None

@@ -24,6 +24,23 @@ from core.camera import read_calibration
 from core.errors import InputError
 from model.predict import draw, format_prediction, load_image, predict, to_input
 
+OUT_FORMATS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")  # what --out may name (OpenCV writes them)
+ASPECT_TOLERANCE = 0.01  # a calibration fits an image whose aspect ratio is within 1 % of its photo's
+
+
+def check_calibration_fits(path: str, calib: dict, width: int, height: int) -> None:
+    """Refuse a calibration of a photo whose aspect ratio is not the image's: the image cannot
+    be that photo resized, so its camera (K scaled to the image) would place the grasp wrongly."""
+    cw, ch = (int(v) for v in calib["image_size"])
+    got, want = width / height, cw / ch
+    if abs(got / want - 1) > ASPECT_TOLERANCE:
+        raise InputError(
+            path,
+            "image_size",
+            f"the calibrated photo is {cw} x {ch} (aspect {want:.3f}), the image {width} x {height} (aspect "
+            f"{got:.3f}): not a resized copy of that photo; pass the calibration of the image's own photo",
+        )
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.predict", description=__doc__.split("\n\n")[0])
@@ -36,6 +53,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--params", default="params.yaml", help="backgrounds.board (board placement) with --calibration")
     ap.add_argument("--device", default="cpu")
     a = ap.parse_args(argv)
+    out = Path(a.out) if a.out else Path(a.image).with_suffix(".prediction.jpg")
+    if out.suffix.lower() not in OUT_FORMATS:
+        shown = out.suffix or "no extension"
+        print(f"error: --out {out}: {shown} is not an image format ({', '.join(OUT_FORMATS)})", file=sys.stderr)
+        return 2
+    from evaluation.devices import device_problem
+
+    problem = device_problem(a.device)
+    if problem:
+        print(f"error: --device {a.device}: {problem}; use cpu", file=sys.stderr)
+        return 2
     import cv2
 
     from model.checkpoint import load
@@ -68,6 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from pipeline.params import load_params
 
             calib = read_calibration(a.calibration)
+            check_calibration_fits(a.calibration, calib, image.shape[1], image.shape[0])
             board = Board.from_params(load_params(backgrounds_params.SECTION, path=a.params)["backgrounds"]["board"])
             grasp_point = Robot(board).fk_board
         pred = predict(model, image, a.text, a.score, calib, grasp_point, a.device)
@@ -75,14 +104,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_prediction(pred))
-    out = Path(a.out) if a.out else Path(a.image).with_suffix(".prediction.jpg")
     pic = draw(
         image, pred.boxes, pred.labels, pred.scores, pred.class_names, pred.target, pred.grasp_px, caption=a.text
     )
     from core.files import atomic_path
 
     with atomic_path(out) as tmp:
-        ok, buf = cv2.imencode(out.suffix or ".jpg", cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+        ok, buf = cv2.imencode(out.suffix.lower(), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
         if not ok:
             print(f"error: cannot encode {out}", file=sys.stderr)
             return 2

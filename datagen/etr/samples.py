@@ -55,6 +55,13 @@ def build_samples(
     layout_ids = np.array(sorted(by_layout))
     layout_ids = layout_ids[rng_for(seed, "layout-order").permutation(len(layout_ids))]
     order = canonical_order(len(layout_ids), len(background_ids))
+    if subset > len(order):
+        raise InputError(
+            PARAMS_FILE,
+            "subset",
+            f"{subset:,} is more than the {len(order):,} samples there are ({len(layout_ids):,} layouts x "
+            f"{len(background_ids)} backgrounds x {VARIANTS} variants): set at most {len(order):,}, or 0 for all",
+        )
     if subset:
         order = order[:subset]
     val = set(val_ids)

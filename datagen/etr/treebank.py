@@ -85,6 +85,11 @@ class Treebank:
         return sorted({s.before for s in self.scenes.values()})
 
 
+# Longer "words" are not words (a pasted blob, a missing space): the command is discarded with
+# its reason rather than putting the blob into the vocabulary. The generator's longest is 10.
+MAX_WORD_CHARS = 32
+
+
 def reason_class(reason: str) -> str:
     """A discard reason without its particulars (ids, quoted values, comment text), for counts."""
     if reason.startswith("annotated as faulty in comments.xml"):
@@ -345,6 +350,12 @@ def _read_commands(src: _Source, tb: Treebank, dropped_scenes: set[str], max_wor
                 raise ValueError("empty command text")
             if max_words and len(text.split()) > max_words:
                 raise ValueError(f"{len(text.split())} words, more than etr.max_words = {max_words}: {quote(text)}")
+            longest = max(text.split(), key=len)
+            if len(longest) > MAX_WORD_CHARS:
+                raise ValueError(
+                    f"a word of {len(longest):,} characters, more than the {MAX_WORD_CHARS} a word may have: "
+                    f"{quote(longest, 40)}"
+                )
         except ValueError as e:
             tb.discarded.append(Discard("command", ident, file, str(e)))
             continue

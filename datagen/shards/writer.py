@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ from tqdm import tqdm
 
 from core import blocks, joints, nico_arm
 from core.errors import InputError
-from core.files import file_sha256, remove_stale_temps, temp_dir_for
+from core.files import file_sha256, make_temp_dir, remove_stale_temps
 from core.shards import FORMAT_VERSION, JOINT_NORMALISATION, METADATA_KEY, SCHEMA, SPLITS
 from datagen.shards.config import ShardParams
 from datagen.shards.inputs import jpeg_size
@@ -113,10 +112,8 @@ def write_shards(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     # the folder goes where atomic writes put their temporary files (.dvc/tmp/atomic, named with
     # this process's id): one left by a killed run is removed here, by the next run
-    tmp_root = temp_dir_for(out_dir)
-    remove_stale_temps(tmp_root)
     remove_stale_temps(out_dir.parent, names=[out_dir.name], legacy=True)  # before the process id
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{os.getpid()}.", suffix=".tmp", dir=tmp_root))
+    tmp = make_temp_dir(out_dir)  # with the umask's permissions (mkdtemp's are 0700)
     try:
         spool_dir = tmp / ".spool"
         spool_dir.mkdir()

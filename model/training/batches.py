@@ -69,8 +69,14 @@ class Batches:
         self._it = None
 
 
-def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    """The model's inputs from a collated batch."""
+def cell_index(cells: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """Grid cells [B, 3] (x, y, z) -> index x * squares * levels + y * levels + z (the IK table's order)."""
+    squares, levels = grid
+    return (cells[:, 0] * squares + cells[:, 1]) * levels + cells[:, 2]
+
+
+def to_device(batch: Mapping[str, Any], device: torch.device, grid: tuple[int, int]) -> dict[str, Any]:
+    """The model's inputs from a collated batch (`grid`: the board's squares and levels)."""
     return {
         "images": batch["image"].to(device, non_blocking=True),
         "tokens": batch["tokens"].to(device),
@@ -79,4 +85,5 @@ def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
         "joints": batch["joints"].to(device),
         "camera": batch["camera"].to(device) if "camera" in batch else None,
         "target_boxes": batch["target_box"].to(device),
+        "target_cells": cell_index(batch["target_cell"], grid).to(device),
     }

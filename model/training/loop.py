@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,7 +32,7 @@ from model.vocab import Tokenizer
 STAGE = "train"
 
 
-LOSS_KEYS = ("reg", "cls", "vis", "ground", "replay", "total")
+LOSS_KEYS = ("reg", "cls", "vis", "cell", "ground", "replay", "total")
 
 
 def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.PathLike) -> Tokenizer:
@@ -85,6 +86,7 @@ class Outcome:
     lr: float
     seconds: float
     model: nn.Module
+    step_times: list[float]  # time.perf_counter() after each step of this run (throughput benchmarks)
 
 
 def train(
@@ -99,8 +101,10 @@ def train(
     data_id: str,
     dist: Dist | None = None,
     log: Any = None,
+    cell_joints: torch.Tensor | None = None,
 ) -> Outcome:
-    """Train (or resume) and write models/. Every rank calls this with its own dataset copy."""
+    """Train (or resume) and write models/. Every rank calls this with its own dataset copy.
+    `cell_joints`: the IK table (normalised joints per grid cell) that a cell head outputs."""
     log = log or get_logger(STAGE)
     d = dist or Dist()
     device = pick_device(d)
@@ -108,6 +112,10 @@ def train(
     seed = int(rng_for(tp.seed, "train", "init").integers(2**31))
     torch.manual_seed(seed)
     model = build_model(config, tp.pretrained).to(device)
+    if config.reach == "cell":
+        if cell_joints is None:
+            raise ValueError("a cell head needs the IK table (cell_joints)")
+        model.visuomotor.set_cell_joints(cell_joints)
     if d.main:
         log.info(
             f"model: {config.backbone} at {config.input_size[0]}x{config.input_size[1]}, fusion "
@@ -171,11 +179,12 @@ def train(
     count = 0
     monitor = "vis" if config.loss_vis > 0 else "total"
     last: dict[str, float] = {}
+    step_times: list[float] = []
     bar = tqdm(total=tp.iterations, initial=step, desc="train", unit="it", disable=not d.main, dynamic_ncols=True)
     try:
         while step < tp.iterations:
             batch = next(batches)
-            inputs = to_device(batch, device)
+            inputs = to_device(batch, device, (config.squares, config.levels))
             losses, _ = model(
                 inputs["images"],
                 inputs["tokens"],
@@ -184,6 +193,7 @@ def train(
                 inputs["joints"],
                 camera=inputs["camera"],
                 target_boxes=inputs["target_boxes"],
+                target_cells=inputs["target_cells"],
             )
             if not torch.isfinite(losses["total"]):
                 raise FloatingPointError(
@@ -205,6 +215,7 @@ def train(
                 base_lrs = [g["lr"] for g in opt.param_groups]
             step += 1
             count += 1
+            step_times.append(time.perf_counter())
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
                 window[k] = window.get(k, 0.0) + float(v.detach())
@@ -256,7 +267,7 @@ def train(
         )
     if d.world > 1:
         torch.distributed.barrier()
-    return Outcome(step, resumed_from, last, opt.param_groups[0]["lr"], watch.seconds, unwrap(model))
+    return Outcome(step, resumed_from, last, opt.param_groups[0]["lr"], watch.seconds, unwrap(model), step_times)
 
 
 def joint_limits(dataset: Any) -> dict[str, Any] | None:

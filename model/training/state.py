@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from core.errors import InputError
-from model.checkpoint import save_record, unwrap
+from model.checkpoint import check_checksum, save_record, unwrap
 from model.training.batches import Batches
 from model.training.distributed import Dist, all_gather
 
@@ -62,4 +62,5 @@ def read_state(path: Path) -> dict[str, Any]:
         raise InputError(path, "resume state", f"cannot read (delete it to start afresh): {e}") from e
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise InputError(path, "format", f"not a {STATE_FORMAT} file (delete it to start afresh)")
+    check_checksum(state, path, required=False)  # states written before checksums have none
     return state

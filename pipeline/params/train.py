@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from core.params import Bool, Choice, Float, Int, Nullable, Section, Seq, Spec, Text
-from model.config import BACKBONES, FUSIONS, NORMS
+from model.config import BACKBONES, FUSIONS, NORMS, REACHES
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
 WORKER_STARTS = ("spawn", "forkserver", "fork")
+FRAMES = ("image", "board")  # what the model sees: the whole image, or its board crop (core.crop)
 
 SECTION: dict[str, Spec] = {
     "train": Section(
@@ -17,6 +18,10 @@ SECTION: dict[str, Spec] = {
             "norm": Choice(NORMS),
             "trainable_layers": Int(lo=0, hi=5),
             "fpn_channels": Int(lo=8),
+            "pyramid_levels": Int(lo=3, hi=5),
+            "head_depth": Int(lo=1, hi=4),
+            "frame": Choice(FRAMES),
+            "crop_margin": Float(lo=0),
             "input_size": Seq(Int(lo=32), length=2),
             "size_divisible": Int(lo=32),
             "iterations": Int(lo=1),
@@ -46,7 +51,7 @@ SECTION: dict[str, Spec] = {
             "worker_start": Choice(WORKER_STARTS),
             "anchors": Section(
                 {
-                    "sizes": Seq(Float(lo=0, lo_open=True), length=5),
+                    "sizes": Seq(Float(lo=0, lo_open=True), min_len=3),
                     "ratios": Seq(Float(lo=0, lo_open=True), min_len=1),
                     "scales": Seq(Float(lo=0, lo_open=True), min_len=1),
                     "scale_with_input": Bool(),
@@ -65,6 +70,7 @@ SECTION: dict[str, Spec] = {
             "visuomotor": Section(
                 {
                     "fusion": Choice(FUSIONS),
+                    "reach": Choice(REACHES),
                     "teacher_forcing": Float(lo=0, hi=1),
                     "feature_dim": Int(lo=0),
                     "replay": Int(lo=0),

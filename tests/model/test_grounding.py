@@ -80,3 +80,51 @@ def test_replay_fits_the_mlp_on_remembered_boxes() -> None:
         h.replay_loss(torch.rand(2, 4) * 100, None, torch.rand(2, 6))
     assert len(h._memory[0]) == 8  # the last 8 rows only
     assert head(camera=False).replay_loss(torch.rand(2, 4), None, torch.rand(2, 6)) is None
+
+
+def cell_head() -> GroundedReachHead:
+    h = head(reach="cell")
+    h.set_cell_joints(torch.rand(8 * 8 * 8, 6, generator=torch.Generator().manual_seed(0)))
+    return h
+
+
+@pytest.mark.parametrize("cell", [0, 17, 300, 511])
+def test_the_cell_head_outputs_the_ik_tables_joints_exactly_for_a_one_hot_cell(cell: int, monkeypatch) -> None:
+    h = cell_head()
+    one_hot = torch.full((1, 512), -1e4)
+    one_hot[0, cell] = 1e4
+    monkeypatch.setattr(h, "cell_logits", lambda x: one_hot)
+    joints, logits = h.outputs(torch.zeros(1, 10))
+    assert logits is not None
+    assert torch.equal(joints[0], h.cell_joints[cell])
+
+
+@pytest.mark.parametrize("cell", [(0, 0, 0), (3, 5, 0), (7, 7, 2), (4, 1, 6)])
+def test_the_cell_prior_is_highest_on_the_cell_the_ray_meets_at_each_level(cell: tuple[int, int, int]) -> None:
+    """With an untrained MLP zeroed out, the logits are the rays' prior: at the block's own level
+    the best cell is the block's cell (grid index x * 64 + y * 8 + z, the IK table's order)."""
+    from model.training.batches import cell_index
+
+    calib = look_at_calibration(BOARD)
+    u, v = project_board_points(calib, BOARD.cell_centre(*cell), IMAGE)
+    sx, sy = INPUT[0] / IMAGE[0], INPUT[1] / IMAGE[1]
+    box = torch.tensor([[u * sx - 8, v * sy - 8, u * sx + 8, v * sy + 8]], dtype=torch.float32)
+    cam = torch.from_numpy(camera_vector(scaled_camera(calib, IMAGE)))[None]
+    h = cell_head()
+    torch.nn.init.zeros_(h.mlp[-1].weight)
+    torch.nn.init.zeros_(h.mlp[-1].bias)
+    logits = h.cell_logits(h.geometry(box, cam))[0].view(8, 8, 8)  # x, y, z
+    x, y, z = cell
+    assert divmod(int(logits[:, :, z].argmax()), 8) == (x, y)
+    assert int(cell_index(torch.tensor([cell]), (8, 8))) == (x * 8 + y) * 8 + z
+
+
+def test_the_cell_head_learns_from_replay_and_its_loss_includes_the_cell() -> None:
+    h = cell_head()
+    h.replay, h.replay_batch = 64, 8
+    box = torch.tensor([[100.0, 100.0, 120.0, 120.0]]).repeat(4, 1)
+    cam = torch.from_numpy(camera_vector(scaled_camera(look_at_calibration(BOARD), IMAGE)))[None].repeat(4, 1)
+    loss = h.replay_loss(box, cam, torch.rand(4, 6), torch.tensor([5, 6, 7, 8]))
+    assert loss is not None and float(loss.detach()) > 1.0  # cross-entropy over 512 cells is part of it
+    with pytest.raises(ValueError, match="regresses"):
+        head().set_cell_joints(torch.zeros(512, 6))

@@ -159,8 +159,10 @@ def test_config_round_trip_and_errors():
             "backbone": "resnet50",
             "input_size": [990, 540],
             "loss": {"reg": 0},
-            "anchors": {"scale_with_input": False},
-            "visuomotor": {"fusion": "pooled"},
+            "pyramid_levels": 5,
+            "frame": "image",
+            "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": False},
+            "visuomotor": {"fusion": "pooled", "reach": "regress"},
         },
     )
     c = config_from_params(train, vocab_size=40, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
@@ -223,6 +225,8 @@ def test_group_norm_everywhere_and_scaled_anchors():
             "input_size": [496, 272],
             "norm": "group",
             "fpn_channels": 64,
+            "pyramid_levels": 5,
+            "frame": "image",
             "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": True},
         },
     )

@@ -152,7 +152,7 @@ def fixed_loss(model: torch.nn.Module, tokenizer: Tokenizer, n: int) -> float:
     total = 0.0
     with torch.no_grad():
         for i in range(n):
-            x = to_device(collate([make_item(i, tokenizer)]), torch.device("cpu"))
+            x = to_device(collate([make_item(i, tokenizer)]), torch.device("cpu"), (8, 8))
             total += float(model(x["images"], x["tokens"], x["token_mask"], x["targets"], x["joints"])[0]["total"])
     return total / n
 
@@ -290,7 +290,7 @@ def test_adamw_leaves_norms_and_biases_undecayed():
     assert make_optimizer(model, tiny_params()).param_groups[0]["weight_decay"] == 0.0  # the paper's Adam
 
 
-def test_stage_on_real_shards(tmp_path):
+def test_stage_on_real_shards(tmp_path, monkeypatch):
     """pipeline.train.run() end to end on shards written by the shards stage's own fixtures
     (ShardDataset, DataLoader worker, vocabulary from the train sentences)."""
     from tests.fixtures.shards import fixture_params, make_inputs, run_stage
@@ -318,7 +318,9 @@ def test_stage_on_real_shards(tmp_path):
             },
         ),
     }
-    out = run(params, dirs["out"], tmp_path / "models", tmp_path / "state", tmp_path / "live")
+    out = run(
+        params, dirs["out"], tmp_path / "models", tmp_path / "state", tmp_path / "live", dirs["ik"] / "grid.parquet"
+    )
     assert out.step == 3 and {"reg", "cls", "vis", "ground", "total"} <= set(out.losses)
     model = load(tmp_path / "models")
     from model.data import sentences
@@ -333,6 +335,28 @@ def test_stage_on_real_shards(tmp_path):
         hi.tolist()
     )
     assert lo[0] > JOINT_LOWER[0]
+    published = {p: p.read_bytes() for p in (tmp_path / "live").rglob("*") if p.is_file()}
+    assert any(p.name == "cell.tsv" for p in published)  # params.yaml's cell head logs its loss
+
+    # a new run that fails mid-training (here: its third batch) leaves the published curves as they were
+    import model.training.loop as loop
+
+    calls = {"n": 0}
+    real = loop.to_device
+
+    def failing(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("stopped in the middle of training")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(loop, "to_device", failing)
+    again = {**params, "train": {**params["train"], "seed": 2}}
+    with pytest.raises(RuntimeError, match="middle"):
+        run(again, dirs["out"], tmp_path / "models", tmp_path / "state", tmp_path / "live", dirs["ik"] / "grid.parquet")
+    assert {p: p.read_bytes() for p in (tmp_path / "live").rglob("*") if p.is_file()} == published
+    monkeypatch.undo()
+
     params["train"]["language"]["max_tokens"] = 2
     with pytest.raises(InputError, match="max_tokens"):
         run(params, dirs["out"], tmp_path / "m2", tmp_path / "s2", tmp_path / "l2")

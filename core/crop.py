@@ -1,0 +1,146 @@
+"""The board crop: the part of a calibrated image where blocks can be, at a fixed output size.
+
+Blocks stand only on the board, so the model need not see the rest of the room. From an image's
+camera (K at the image's size, R and t board -> OpenCV camera) the crop box is the bounding box of
+the board's squared area, widened by `margin` on every side, from the board plane up to the top
+of a full stack (`levels` blocks), grown about its centre to the output's aspect ratio:
+
+    u_crop = (u - x0) * sx,   v_crop = (v - y0) * sy        (pixel-edge coordinates)
+
+Boxes map by that affine map and back; the crop's intrinsics follow from it (pixel centres map
+as cv2.resize maps them), so the crop is again a pinhole image with its own K, R and t. A crop box
+reaching past the image is filled with grey (the photo's lens edge, never a block).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from core.camera import project
+
+FILL = 114  # grey for crop pixels outside the image (mid-level, as letterboxing detectors use)
+
+
+@dataclass(frozen=True)
+class BoardRegion:
+    """The volume blocks can occupy: the squared area (+ margin) up to a full stack."""
+
+    side: float  # metres: squares * square_size
+    height: float  # metres: levels * block_size
+    margin: float  # metres around the squared area (a noisy block sticks out of its cell)
+
+    @classmethod
+    def from_board(cls, board: Mapping[str, Any], margin: float) -> BoardRegion:
+        """From params.yaml's `backgrounds.board` section."""
+        return cls(
+            side=float(board["squares"]) * float(board["square_size"]),
+            height=float(board["levels"]) * float(board["block_size"]),
+            margin=float(margin),
+        )
+
+    def corners(self) -> np.ndarray:
+        """(8, 3) board-frame corners of the region's box."""
+        lo, hi = -self.margin, self.side + self.margin
+        return np.array([[x, y, z] for x in (lo, hi) for y in (lo, hi) for z in (0.0, self.height)], float)
+
+
+@dataclass(frozen=True)
+class Crop:
+    """One image's crop: u_crop = (u - x0) * sx, v_crop = (v - y0) * sy (pixel edges)."""
+
+    x0: float
+    y0: float
+    sx: float
+    sy: float
+    size: tuple[int, int]  # (width, height) of the crop
+
+    def as_vector(self) -> np.ndarray:
+        return np.array([self.x0, self.y0, self.sx, self.sy], np.float32)
+
+    def boxes_to_crop(self, boxes: Any) -> np.ndarray:
+        """[N, 4] x1 y1 x2 y2 image pixels -> crop pixels."""
+        b = np.asarray(boxes, np.float64).reshape(-1, 4)
+        off = np.array([self.x0, self.y0, self.x0, self.y0])
+        return (b - off) * np.array([self.sx, self.sy, self.sx, self.sy])
+
+    def boxes_from_crop(self, boxes: Any) -> np.ndarray:
+        """Inverse of boxes_to_crop."""
+        b = np.asarray(boxes, np.float64).reshape(-1, 4)
+        off = np.array([self.x0, self.y0, self.x0, self.y0])
+        return b / np.array([self.sx, self.sy, self.sx, self.sy]) + off
+
+    def points_to_crop(self, uv: Any) -> np.ndarray:
+        """(..., 2) pixel-centre coordinates of the image -> of the crop."""
+        p = np.asarray(uv, np.float64)
+        return (p + 0.5 - np.array([self.x0, self.y0])) * np.array([self.sx, self.sy]) - 0.5
+
+    def intrinsics(self, K: Any) -> np.ndarray:
+        """K of the crop from K of the image (centres: u' = (u + 0.5 - x0) * sx - 0.5)."""
+        K = np.asarray(K, float)
+        K2 = K.copy()
+        K2[0, :] *= self.sx
+        K2[1, :] *= self.sy
+        K2[0, 2] = (K[0, 2] + 0.5 - self.x0) * self.sx - 0.5
+        K2[1, 2] = (K[1, 2] + 0.5 - self.y0) * self.sy - 0.5
+        K2[2] = K[2]
+        return K2
+
+    def camera(self, cam: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """A camera {K, R, t} of the image -> that of the crop (R, t unchanged)."""
+        return {"K": self.intrinsics(cam["K"]), "R": np.asarray(cam["R"], float), "t": np.asarray(cam["t"], float)}
+
+    def apply(self, image: np.ndarray) -> np.ndarray:
+        """The crop of an (H, W, C) uint8 image at `size` (area resampling; outside: FILL)."""
+        w, h = self.size
+        cw, ch = w / self.sx, h / self.sy
+        x0, y0 = int(round(self.x0)), int(round(self.y0))
+        x1, y1 = int(round(self.x0 + cw)), int(round(self.y0 + ch))
+        H, W = image.shape[:2]
+        pad = (max(0, -y0), max(0, y1 - H), max(0, -x0), max(0, x1 - W))
+        if any(pad):
+            image = cv2.copyMakeBorder(image, *pad, cv2.BORDER_CONSTANT, value=(FILL,) * 3)
+            x0, x1, y0, y1 = x0 + pad[2], x1 + pad[2], y0 + pad[0], y1 + pad[0]
+        return cv2.resize(image[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def board_crop(cam: Mapping[str, Any], image_size: Sequence[int], region: BoardRegion, size: Sequence[int]) -> Crop:
+    """The crop of an image of `image_size` (W, H) seen by camera {K, R, t}: integer crop box
+    around the projected region, of the output's aspect ratio, output `size` (W, H)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(cam["R"], float)
+    T[:3, 3] = np.asarray(cam["t"], float).ravel()
+    uv = project(np.asarray(cam["K"], float), T, region.corners()) + 0.5  # pixel edges
+    (ux0, uy0), (ux1, uy1) = uv.min(0), uv.max(0)
+    w, h = int(size[0]), int(size[1])
+    aspect = w / h
+    bw, bh = ux1 - ux0, uy1 - uy0
+    if bw / bh < aspect:
+        bw = bh * aspect
+    else:
+        bh = bw / aspect
+    cw = int(math.ceil(bw))
+    ch = max(1, int(round(cw / aspect)))
+    if ch < bh:  # rounding must not cut the region
+        ch = int(math.ceil(bh))
+    x0 = int(math.floor((ux0 + ux1) / 2 - cw / 2))
+    y0 = int(math.floor((uy0 + uy1) / 2 - ch / 2))
+    # keep the box inside the image where it fits (fewer filled pixels, same region)
+    W, H = int(image_size[0]), int(image_size[1])
+    if cw <= W:
+        x0 = min(max(x0, 0), W - cw) if ux0 >= 0 and ux1 <= W else x0
+    if ch <= H:
+        y0 = min(max(y0, 0), H - ch) if uy0 >= 0 and uy1 <= H else y0
+    x0 = min(x0, int(math.floor(ux0)))  # the region stays inside, whatever the rounding
+    y0 = min(y0, int(math.floor(uy0)))
+    x0 = max(x0, int(math.ceil(ux1)) - cw)
+    y0 = max(y0, int(math.ceil(uy1)) - ch)
+    return Crop(float(x0), float(y0), w / cw, h / ch, (w, h))
+
+
+__all__ = ["BoardRegion", "Crop", "board_crop", "FILL"]

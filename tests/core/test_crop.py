@@ -1,0 +1,103 @@
+"""The board crop (core.crop): the region inside it, boxes there and back, the crop's intrinsics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.board import Board
+from core.camera import board_to_camera as board_to_cv
+from core.camera import project, scale_intrinsics
+from core.crop import BoardRegion, Crop, board_crop
+
+BOARD = {"squares": 8, "square_size": 0.03, "levels": 8, "block_size": 0.026}
+SIZE = (990, 540)
+OUT = (384, 224)
+
+
+def cameras() -> list[dict]:
+    """Cameras drawn as the synthetic photos' are (datagen.scenery: 4 training, 3 validation
+    poses near the robot's eyes), K at the stored 990 x 540."""
+    from datagen.scenery.cameras import CameraModel, board_to_camera, training_camera, validation_camera
+    from pipeline.params.all_sections import load_all_params
+
+    p = load_all_params()["backgrounds"]
+    board = Board.from_params(p["board"])
+    model = CameraModel.from_params(p["camera"])
+    out = []
+    for k, draw in enumerate([training_camera] * 4 + [validation_camera] * 3):
+        T_cw = draw(np.random.default_rng(k), model, board)
+        rvec, tvec = board_to_camera(board, T_cw)
+        T = board_to_cv(rvec, tvec)
+        out.append({"K": scale_intrinsics(model.K, model.size, SIZE), "R": T[:3, :3], "t": T[:3, 3]})
+    return out
+
+
+def stack_points() -> np.ndarray:
+    """Corners of an 8-high stack's blocks on every cell (board frame)."""
+    s, b = BOARD["square_size"], BOARD["block_size"]
+    pts = []
+    for x in range(8):
+        for y in range(8):
+            cx, cy = (x + 0.5) * s, (y + 0.5) * s
+            for dx in (-b / 2, b / 2):
+                for dy in (-b / 2, b / 2):
+                    for z in (0.0, 8 * b):
+                        pts.append([cx + dx, cy + dy, z])
+    return np.array(pts)
+
+
+def T_of(cam: dict) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cam["R"], cam["t"]
+    return T
+
+
+@pytest.mark.parametrize("k", range(7))
+def test_the_board_and_a_full_stack_on_any_cell_lie_inside_the_crop(k: int) -> None:
+    cam = cameras()[k]
+    crop = board_crop(cam, SIZE, BoardRegion.from_board(BOARD, 0.015), OUT)
+    uv = project(cam["K"], T_of(cam), stack_points())
+    inside = crop.points_to_crop(uv)
+    assert (inside >= -0.5).all() and (inside[:, 0] <= OUT[0] - 0.5).all() and (inside[:, 1] <= OUT[1] - 0.5).all()
+    assert abs(crop.sx / crop.sy - 1) < 0.01  # the crop keeps the aspect ratio (nearly isotropic)
+
+
+def test_boxes_map_into_the_crop_and_back_within_half_a_pixel() -> None:
+    crop = Crop(117.0, -23.0, 384 / 701, 224 / 409, OUT)
+    rng = np.random.default_rng(0)
+    boxes = np.sort(rng.uniform(0, 990, (50, 2)), 1)[:, [0, 0, 1, 1]]
+    boxes[:, [1, 3]] = np.sort(rng.uniform(0, 540, (50, 2)), 1)
+    back = crop.boxes_from_crop(crop.boxes_to_crop(boxes))
+    assert np.abs(back - boxes).max() < 0.5
+    assert np.abs(back - boxes).max() < 1e-9  # exact up to float rounding
+
+
+@pytest.mark.parametrize("k", range(7))
+def test_the_crop_intrinsics_project_a_block_centre_where_the_crop_puts_its_projection(k: int) -> None:
+    cam = cameras()[k]
+    crop = board_crop(cam, SIZE, BoardRegion.from_board(BOARD, 0.015), OUT)
+    centres = np.array(
+        [[(x + 0.5) * 0.03, (y + 0.5) * 0.03, (z + 0.5) * 0.026] for x, y, z in [(0, 0, 0), (7, 7, 7), (3, 5, 2)]]
+    )
+    in_image = project(cam["K"], T_of(cam), centres)
+    in_crop = project(crop.intrinsics(cam["K"]), T_of(cam), centres)
+    assert np.abs(crop.points_to_crop(in_image) - in_crop).max() < 1e-6
+
+
+def test_the_crop_of_an_image_puts_a_pixel_where_the_map_says() -> None:
+    """A bright pixel of the image lands where points_to_crop maps it (within a crop pixel)."""
+    img = np.zeros((540, 990, 3), np.uint8)
+    img[300:304, 500:504] = 255  # a 4 x 4 spot centred at (501.5, 301.5)
+    crop = Crop(200.0, 100.0, 384 / 660, 224 / 385, OUT)
+    out = crop.apply(img).astype(float).sum(2)
+    ys, xs = np.nonzero(out)
+    centre = np.array([np.average(xs, weights=out[ys, xs]), np.average(ys, weights=out[ys, xs])])
+    assert np.abs(centre - crop.points_to_crop([501.5, 301.5])).max() < 0.6
+
+
+def test_a_crop_box_past_the_image_is_filled_not_shifted() -> None:
+    crop = Crop(-50.0, -40.0, 0.5, 0.5, (100, 60))
+    out = crop.apply(np.full((100, 100, 3), 255, np.uint8))
+    assert out.shape == (60, 100, 3)
+    assert out[0, 0, 0] < 255 and out[-1, -1, 0] < 255 and out[40, 50, 0] == 255

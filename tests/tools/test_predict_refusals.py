@@ -1,0 +1,105 @@
+"""Issue 20, `tools.predict`: a device that is not present, an `--out` that is not an image
+format and a calibration of a photo of another aspect are each refused with one line."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import save_model
+from model.network import build_model
+from model.vocab import Tokenizer
+from tests.fixtures.project import tiny_config
+from tools.predict import main
+
+SIZE = (248, 136)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    tok = Tokenizer.build(["pick up the red cube"])
+    cfg = tiny_config(input_size=SIZE, vocab_size=len(tok), max_tokens=8, fpn_channels=32)
+    path = tmp_path_factory.mktemp("model") / "model.pt"
+    save_model(path, build_model(cfg).eval(), cfg, tok, step=1)
+    return path
+
+
+@pytest.fixture
+def image(tmp_path):
+    path = tmp_path / "img.png"
+    cv2.imwrite(str(path), np.random.default_rng(0).integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8))
+    return path
+
+
+def _run(capsys, *args):
+    rc = main(list(args))
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+@pytest.mark.parametrize("name", ["p.txt", "p"])
+def test_out_that_is_not_an_image_format_is_refused_before_any_work(checkpoint, image, tmp_path, capsys, name):
+    out = tmp_path / name
+    rc, stdout, err = _run(
+        capsys,
+        "--checkpoint",
+        str(checkpoint),
+        "--image",
+        str(image),
+        "--text",
+        "pick up the red cube",
+        "--out",
+        str(out),
+    )
+    assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
+    assert f"--out {out}:" in err and "is not an image format" in err and not out.exists()
+
+
+def test_out_writes_what_its_extension_says(checkpoint, image, tmp_path, capsys):
+    out = tmp_path / "p.PNG"
+    rc, _, _ = _run(
+        capsys,
+        "--checkpoint",
+        str(checkpoint),
+        "--image",
+        str(image),
+        "--text",
+        "pick up the red cube",
+        "--out",
+        str(out),
+    )
+    assert rc == 0 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("device", ["cuda", "cuda:0"])
+def test_cuda_without_cuda_is_one_line(checkpoint, image, tmp_path, capsys, monkeypatch, device):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    rc, stdout, err = _run(
+        capsys, "--checkpoint", str(checkpoint), "--image", str(image), "--text", "red cube", "--device", device
+    )
+    assert (
+        rc == 2
+        and stdout == ""
+        and err
+        == f"error: --device {device}: no CUDA device on this machine (torch.cuda.is_available() is false); use cpu\n"
+    )
+
+
+def test_calibration_of_a_photo_of_another_aspect_is_refused(checkpoint, image, tmp_path, capsys):
+    calib = tmp_path / "c.json"
+    K = [[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]]
+    calib.write_text(json.dumps({"K": K, "rvec": [0, 0, 0], "tvec": [0, 0, 1], "image_size": [1280, 960]}))
+    rc, stdout, err = _run(
+        capsys,
+        *("--checkpoint", str(checkpoint), "--image", str(image), "--text", "pick up the red cube"),
+        *("--calibration", str(calib), "--out", str(tmp_path / "o.jpg")),
+    )
+    assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
+    assert f"{calib}: image_size: the calibrated photo is 1280 x 960 (aspect 1.333), the image 248 x 136" in err
