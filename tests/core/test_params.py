@@ -70,7 +70,7 @@ def test_params_yaml_passes_unchanged():
         ("train.optimizer.lr", 0, "train.optimizer.lr: 0 (an integer): expected a number > 0"),
         ("train.input_size", [496, "272"], "train.input_size[1]: '272' (a text): expected an integer >= 32"),
         ("train.input_size", [496], "train.input_size: [496] (a list): expected a list of 2 values"),
-        ("train.backbone", "vgg16", "train.backbone: 'vgg16' (a text): expected one of resnet18"),
+        ("train.backbone", "vgg16", "train.backbone: 'vgg16' (a text): expected one of resnet10"),
         ("render.jpeg_quality", 101, "render.jpeg_quality: 101 (an integer): expected an integer >= 1 and <= 100"),
         ("render.light.elevation_deg", [80, 35], "render.light.elevation_deg: [80, 35] (a list): expected [low, high]"),
         ("shards.shuffle", "yes", "shards.shuffle: 'yes' (a text): expected true or false"),

@@ -91,11 +91,15 @@ def _foreach(root: Path, name: str) -> set[str]:
     return {s for s in all_stages(root) if s.startswith(f"{name}@")}
 
 
+# every edit of params.yaml reruns check_params (it depends on the whole file; nothing depends on it)
+CHECK = {"check_params"}
+
+
 def test_a_loss_weight_reruns_only_train_and_evaluate(repo):
     with changed_params(repo, train__loss__cls=0.5):
         direct, plan = planned(repo)
-    assert direct == {"train"}
-    assert plan == {"train", "evaluate"}
+    assert direct == {"train"} | CHECK
+    assert plan == {"train", "evaluate"} | CHECK
 
 
 def test_a_render_noise_range_reruns_renders_and_what_follows(repo):
@@ -104,16 +108,16 @@ def test_a_render_noise_range_reruns_renders_and_what_follows(repo):
     renders = _foreach(repo, "render")
     assert len(renders) == 15
     # shards declares render.noise itself (it checks per-sample labels against it)
-    assert direct == renders | {"shards"}
-    assert plan == renders | DOWNSTREAM
+    assert direct == renders | {"shards"} | CHECK
+    assert plan == renders | DOWNSTREAM | CHECK
     assert not plan & ({"etr", "backgrounds", "ik"} | _foreach(repo, "calibrate"))
 
 
 def test_an_ik_parameter_reruns_ik_and_what_follows_but_no_render(repo):
     with changed_params(repo, ik__hover__B=0.09):
         direct, plan = planned(repo)
-    assert direct == {"ik"}
-    assert plan == {"ik"} | DOWNSTREAM
+    assert direct == {"ik"} | CHECK
+    assert plan == {"ik"} | DOWNSTREAM | CHECK
     assert not plan & _foreach(repo, "render")
 
 
