@@ -159,7 +159,7 @@ def build_backbone(
         for pname, p in net.named_parameters():
             if not any(pname.startswith(layer) for layer in train):
                 p.requires_grad_(False)
-        c3 = 128 * type(net.layer2[-1]).expansion  # layer2 (C3) of every torchvision ResNet
+        c3 = 128 * cast(Any, net).layer2[-1].expansion  # layer2 (C3) of every torchvision ResNet
         channels = [c3, 2 * c3, 4 * c3]
         return BackboneWithFPN(
             net,

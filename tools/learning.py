@@ -396,11 +396,11 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
 
     keys = ("vis", "cell", "ground", "cls", "reg")
     fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6))
-    colours = plt.get_cmap("tab20").colors
+    cmap = plt.get_cmap("tab20")
     drawn = False
     handles: dict[str, Any] = {}
     for i, r in enumerate(runs):  # a recipe keeps its colour in every panel
-        colour = colours[i % len(colours)]
+        colour = cmap(i % cmap.N)
         for ax, k in zip(axes, keys):
             tsv = OUT / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
             if tsv.exists():
