@@ -22,8 +22,12 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_a_signal_ends_a_stage_with_one_line(tmp_path, sig):
     code = textwrap.dedent(
         f"""
-        import os, time
+        import os, signal, time
         from core.cli import stage_main
+
+        # a process started in the background by a non-interactive shell (CI, `cmd &`) inherits
+        # SIGINT ignored; Python's own handler is what a user's terminal gives it
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         from core.files import write_text
 
         def main():

@@ -44,46 +44,29 @@ def _run(capsys, *args):
     return rc, cap.out, cap.err
 
 
+def _predict(capsys, checkpoint, image, *extra, text="pick up the red cube"):
+    """tools.predict on the fixture's checkpoint and image with `extra` arguments."""
+    return _run(capsys, "--checkpoint", str(checkpoint), "--image", str(image), "--text", text, *extra)
+
+
 @pytest.mark.parametrize("name", ["p.txt", "p"])
 def test_out_that_is_not_an_image_format_is_refused_before_any_work(checkpoint, image, tmp_path, capsys, name):
     out = tmp_path / name
-    rc, stdout, err = _run(
-        capsys,
-        "--checkpoint",
-        str(checkpoint),
-        "--image",
-        str(image),
-        "--text",
-        "pick up the red cube",
-        "--out",
-        str(out),
-    )
+    rc, stdout, err = _predict(capsys, checkpoint, image, "--out", str(out))
     assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
     assert f"--out {out}:" in err and "is not an image format" in err and not out.exists()
 
 
 def test_out_writes_what_its_extension_says(checkpoint, image, tmp_path, capsys):
     out = tmp_path / "p.PNG"
-    rc, _, _ = _run(
-        capsys,
-        "--checkpoint",
-        str(checkpoint),
-        "--image",
-        str(image),
-        "--text",
-        "pick up the red cube",
-        "--out",
-        str(out),
-    )
+    rc, _, _ = _predict(capsys, checkpoint, image, "--out", str(out))
     assert rc == 0 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("device", ["cuda", "cuda:0"])
 def test_cuda_without_cuda_is_one_line(checkpoint, image, tmp_path, capsys, monkeypatch, device):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    rc, stdout, err = _run(
-        capsys, "--checkpoint", str(checkpoint), "--image", str(image), "--text", "red cube", "--device", device
-    )
+    rc, stdout, err = _predict(capsys, checkpoint, image, "--device", device, text="red cube")
     assert (
         rc == 2
         and stdout == ""
@@ -96,10 +79,6 @@ def test_calibration_of_a_photo_of_another_aspect_is_refused(checkpoint, image, 
     calib = tmp_path / "c.json"
     K = [[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]]
     calib.write_text(json.dumps({"K": K, "rvec": [0, 0, 0], "tvec": [0, 0, 1], "image_size": [1280, 960]}))
-    rc, stdout, err = _run(
-        capsys,
-        *("--checkpoint", str(checkpoint), "--image", str(image), "--text", "pick up the red cube"),
-        *("--calibration", str(calib), "--out", str(tmp_path / "o.jpg")),
-    )
+    rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(calib), "--out", str(tmp_path / "o.jpg"))
     assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
     assert f"{calib}: image_size: the calibrated photo is 1280 x 960 (aspect 1.333), the image 248 x 136" in err
