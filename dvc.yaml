@@ -10,6 +10,8 @@ stages:
     deps:
       - params.yaml
       - pipeline/check_params.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - pipeline/params
       - core/blocks.py
       - core/camera.py
@@ -27,6 +29,8 @@ stages:
     deps:
       - inputs/etr        # a real treebank goes here (etr.source: inputs/etr)
       - pipeline/etr.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - datagen/etr
       - core/blocks.py
       - core/board.py
@@ -54,6 +58,8 @@ stages:
     deps:
       - inputs/photos
       - pipeline/backgrounds.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - datagen/scenery
       - core/board.py
       - core/camera.py
@@ -90,6 +96,8 @@ stages:
       cmd: python -m pipeline.calibrate ${item}
       deps:
         - pipeline/calibrate.py
+        - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+        - core/floatpaths.py
         - datagen/calibration
         - core/board.py
         - core/cli.py
@@ -116,6 +124,8 @@ stages:
       cmd: python -m pipeline.render --background ${item}
       deps:
         - pipeline/render.py
+        - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+        - core/floatpaths.py
         - datagen/render
         - core/blocks.py
         - core/board.py
@@ -154,6 +164,8 @@ stages:
     cmd: python -m pipeline.ik
     deps:
       - pipeline/ik.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - datagen/robot
       - core/blocks.py
       - core/board.py
@@ -189,6 +201,8 @@ stages:
     cmd: python -m pipeline.shards
     deps:
       - pipeline/shards.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - datagen/shards
       - core/blocks.py
       - core/board.py
@@ -229,6 +243,8 @@ stages:
     cmd: python -m pipeline.train
     deps:
       - pipeline/train.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - model/checkpoint.py
       - model/config.py
       - model/data.py
@@ -283,6 +299,8 @@ stages:
     cmd: python -m pipeline.evaluate
     deps:
       - pipeline/evaluate.py
+      - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
+      - core/floatpaths.py
       - datagen/robot
       - evaluation
       - model/checkpoint.py

@@ -167,6 +167,8 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     feature_dim: 0       # (grounded) attended visual features beside the box geometry; 0 = geometry alone
     replay: 4096         # (grounded) the joints MLP also fits the true boxes of the last N training samples seen ...
     replay_batch: 256    # ... this many per step (0 replay = off)
+    class_prior: true    # (grounded) the attention adds the detector's scores for the class the sentence names (off where loss.cls is 0)
+    decode: mode         # (grounded) at inference: mode = the top anchor's box and the top cell's IK joints; mean = the attention-weighted box and expected joints
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression
     semantic_nodes: 4    # (paper/pooled) per token

@@ -24,6 +24,7 @@ BACKBONES = (
 )
 FUSIONS = ("paper", "pooled", "grounded")
 REACHES = ("regress", "cell")
+DECODES = ("mean", "mode")  # the grounded head at inference (model.grounding)
 NORMS = ("auto", "batch", "frozen", "group")
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
 
@@ -72,6 +73,8 @@ class ModelConfig:
     replay: int = 0  # grounded: the MLP also fits boxes of the last N training samples (0 = off)
     replay_batch: int = 64  # rows drawn from that memory per step
     camera: bool = False  # the image's camera (intrinsics, board pose) as an input of the joints
+    class_prior: bool = False  # grounded, loss_cls > 0: the attention reads the detector's scores for the named class
+    decode: str = "mean"  # grounded, at inference: mean (attention-weighted box, expected joints) or mode (top ones)
     image_size: tuple[int, int] = (990, 540)  # (width, height) of the stored images, where K holds
     squares: int = 8  # board geometry (the crop, the cell head), for the grounded head's camera rays
     square_size: float = 0.03  # board geometry, for the grounded head's camera rays (metres)
@@ -124,6 +127,8 @@ class ModelConfig:
             raise bad("reach", "the cell head scores cells through the grounded head's camera rays: fusion grounded")
         if self.reach == "cell" and not self.camera:
             raise bad("reach", "the cell head needs the camera (visuomotor.camera: true)")
+        if self.decode not in DECODES:
+            raise bad("decode", f"expected one of {DECODES}")
         if not self.anchor_ratios or not self.anchor_scales:
             raise bad("anchor_ratios", "ratios and scales must be non-empty")
         if len(self.class_names) < 1 or len(set(self.class_names)) != len(self.class_names):
@@ -153,6 +158,12 @@ class ModelConfig:
         if not self.crop:
             return None
         return BoardRegion(self.squares * self.square_size, self.levels * self.block_size, self.crop_margin)
+
+    @property
+    def uses_class_prior(self) -> bool:
+        """class_prior where it applies: the grounded head, and a trained classification head to
+        read (a loss ablation with cls 0 trains without it)."""
+        return self.class_prior and self.fusion == "grounded" and self.loss_cls > 0
 
     @property
     def num_cells(self) -> int:
@@ -247,6 +258,8 @@ def config_from_params(
         feature_dim=int(vm["feature_dim"]),
         replay=int(vm["replay"]),
         replay_batch=int(vm["replay_batch"]),
+        class_prior=bool(vm["class_prior"]),
+        decode=str(vm["decode"]),
         image_size=(int(image_size[0]), int(image_size[1])),
         squares=int(board["squares"]),
         square_size=float(board["square_size"]),

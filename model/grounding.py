@@ -3,8 +3,11 @@ the attended box is lifted onto the board through the camera, and a small MLP ma
 joints.
 
     score_a = tower(P_l, sentence)[a]                  FiLM-conditioned conv tower per FPN level
+            + w log sum_c q(c | sentence) p_a(c)        (class_prior) q: the class the sentence names,
+                                                        p_a: the detector's class scores at anchor a
     alpha   = softmax over every anchor of every level
     box     = sum_a alpha_a * box_a                     boxes: decoded regression outputs or anchors
+              (decode 'mode': the box of the top anchor)
     geo     = ray through the box centre cut with the 8 block-level planes (board frame, cells),
               the box's metric size at each level, the camera centre   (camera=True)
             | the box in image coordinates                            (camera=False)
@@ -14,10 +17,14 @@ joints.
               top and bottom centres, hit_l is the centre ray's cut with level l's plane (in cells)
     joints  = softmax(cells) @ IK table                    the IK table's normalised joints per cell, so
                                                             that a right cell gives the label exactly
+            | IK table[argmax cells]                       (decode 'mode': the joints of one cell, which
+                                                            the robot can reach; the mean of two cells
+                                                            lies between them)
 
 Loss: MSE on the joints (and, reach 'cell', the cross-entropy of the target's cell) plus the
 grounding loss, -log of the attention mass on the anchors that match the target's box (the
-shards' `target_box`), so the attention is supervised directly.
+shards' `target_box`), so the attention is supervised directly; with class_prior, the
+cross-entropy of q against the target's class.
 Replay (training only): the MLP also fits `replay_batch` (true target box, camera, joints, cell)
 rows drawn from the last `replay` training samples seen, so that it learns the box-to-joints
 geometry from many samples per step rather than from the batch's two.
@@ -32,6 +39,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 from torchvision.ops import box_iou
+
+from model.config import DECODES
 
 CAMERA_FEATURES = 16  # fx, fy, cx, cy, R (board -> camera, row-major), t: model.data.camera_vector
 
@@ -132,8 +141,13 @@ class GroundedReachHead(nn.Module):
         replay: int = 0,
         replay_batch: int = 64,
         norm_layer: Callable[[int], nn.Module] | None = None,
+        num_classes: int = 0,
+        decode: str = "mean",
     ):
         super().__init__()
+        if decode not in DECODES:
+            raise ValueError(f"decode {decode!r}: one of {DECODES}")
+        self.decode = decode
         if replay and feature_dim:
             raise ValueError("replay fits the MLP on stored boxes: it needs feature_dim 0")
         self.teacher_forcing = float(teacher_forcing)
@@ -145,6 +159,9 @@ class GroundedReachHead(nn.Module):
         self.sentence = nn.Linear(d_model, d_model)
         self.tower = GroundingTower(in_channels, num_anchors, d_model, tower_layers, norm_layer)
         self.feature = nn.Linear(in_channels, feature_dim) if feature_dim else None
+        # class_prior (num_classes > 0): which class the sentence names, read against the detector's scores
+        self.named_class = glorot_(nn.Linear(d_model, num_classes)) if num_classes else None
+        self.prior_weight = nn.Parameter(torch.tensor(1.0)) if num_classes else None
         self.reach_mode, self.squares = reach, int(squares)
         n_cells = self.squares * self.squares * levels
         n_geo = levels * 4 + 3 + 4 if camera else 4
@@ -174,16 +191,41 @@ class GroundedReachHead(nn.Module):
         if self.feature is not None:
             glorot_(self.feature)
 
-    def attend(self, features: list[Tensor], encoding: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Grounding logits [B, N] over all anchors and the attended features [B, C]."""
+    def sentence_vector(self, encoding: Tensor, mask: Tensor) -> Tensor:
+        """The sentence [B, d_model]: the masked mean of its token encodings, projected."""
         m = mask[..., None].to(encoding.dtype)
-        s = torch.tanh(self.sentence((encoding * m).sum(1) / m.sum(1).clamp(min=1)))
+        return torch.tanh(self.sentence((encoding * m).sum(1) / m.sum(1).clamp(min=1)))
+
+    def named_class_logits(self, encoding: Tensor, mask: Tensor) -> Tensor:
+        """Logits [B, classes] of the class the sentence names (class_prior)."""
+        if self.named_class is None:
+            raise ValueError("named_class_logits: this head has no class prior")
+        return self.named_class(self.sentence_vector(encoding, mask))
+
+    def class_prior(self, s: Tensor, class_logits: Tensor) -> Tensor:
+        """w log sum_c q(c | s) p_a(c) [B, N]: the detector's (detached) score at every anchor for
+        the class the sentence names."""
+        assert self.named_class is not None and self.prior_weight is not None  # the caller checks
+        q = self.named_class(s).softmax(1)
+        p = torch.sigmoid(class_logits.detach().to(q.dtype))
+        return self.prior_weight * torch.log(torch.einsum("bnc,bc->bn", p, q) + 1e-4)
+
+    def attend(
+        self, features: list[Tensor], encoding: Tensor, mask: Tensor, class_logits: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Grounding logits [B, N] over all anchors and the attended features [B, C];
+        class_logits [B, N, classes]: the detector's, for the class prior."""
+        s = self.sentence_vector(encoding, mask)
         logits, hidden = [], []
         for f, stride in zip(features, self.strides):
             lg, x = self.tower(f, s, self.input_size, stride)
             logits.append(lg)
             hidden.append(x)
         logits_all = torch.cat(logits, 1)
+        if self.named_class is not None:
+            if class_logits is None:
+                raise ValueError("this head reads the detector's class scores (class_prior): pass class_logits")
+            logits_all = logits_all + self.class_prior(s, class_logits)
         alpha = logits_all.softmax(1)
         # attended features: each location's hidden vector weighted by its anchors' attention
         out: Tensor | int = 0
@@ -271,7 +313,10 @@ class GroundedReachHead(nn.Module):
         if self.reach_mode != "cell":
             return self.mlp(x), None
         cells = self.cell_logits(x)
-        return cells.softmax(1) @ cast(Tensor, self.cell_joints), cells
+        table = cast(Tensor, self.cell_joints)
+        if self.decode == "mode" and not self.training:
+            return table[cells.argmax(1)], cells
+        return cells.softmax(1) @ table, cells
 
     def forward(
         self,
@@ -281,6 +326,7 @@ class GroundedReachHead(nn.Module):
         boxes: Tensor,
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
+        class_logits: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """(normalised joints [B, joints], grounding logits [B, N], cell logits [B, cells] or None);
         boxes [B, N, 4] per anchor.
@@ -288,9 +334,11 @@ class GroundedReachHead(nn.Module):
         Training with target_boxes: each sample's attended box is replaced by its true target box
         with probability `teacher_forcing`, so that the joints MLP learns the geometry from clean
         boxes while the attention is still learning where the target is."""
-        logits, feats = self.attend(features, encoding, mask)
-        alpha = logits.softmax(1)
-        box = torch.einsum("bn,bnk->bk", alpha, boxes)
+        logits, feats = self.attend(features, encoding, mask, class_logits)
+        if self.decode == "mode" and not self.training:
+            box = boxes[torch.arange(len(boxes), device=boxes.device), logits.argmax(1)]
+        else:
+            box = torch.einsum("bn,bnk->bk", logits.softmax(1), boxes)
         if self.training and target_boxes is not None and self.teacher_forcing > 0:
             forced = torch.rand(box.shape[0], device=box.device) < self.teacher_forcing
             box = torch.where(forced[:, None], target_boxes.to(box.dtype), box)
@@ -341,6 +389,11 @@ class GroundedReachHead(nn.Module):
     def cell_loss(cell_logits: Tensor, cells: Tensor) -> Tensor:
         """Cross-entropy of the target's cell index (x * squares * levels + y * levels + z)."""
         return F.cross_entropy(cell_logits, cells)
+
+    @staticmethod
+    def named_class_loss(named_logits: Tensor, labels: Tensor) -> Tensor:
+        """Cross-entropy of the class the sentence names against the target's class (class_prior)."""
+        return F.cross_entropy(named_logits, labels)
 
     @staticmethod
     def compute_loss(joints_pred: Tensor, joints_true: Tensor) -> Tensor:

@@ -327,13 +327,15 @@ class VisuomotorRetinaNet(RetinaNet):
         token_mask: Tensor,
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
-        """(normalised joints, grounding logits or None, cell logits or None) from the pyramid and
-        the sentence: the visuomotor head on its own, so that one image's features serve several
-        sentences."""
+        class_logits: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+        """(normalised joints, grounding logits, cell logits, logits of the class the sentence
+        names; each None where the head has none) from the pyramid and the sentence: the
+        visuomotor head on its own, so that one image's features serve several sentences.
+        class_logits: the detector's, read by the grounded head's class prior."""
         encoding, mask = self.language(tokens, token_mask)
         if not self.grounded:
-            return self.visuomotor(features, encoding, mask, camera), None, None
+            return self.visuomotor(features, encoding, mask, camera), None, None, None
         if anchors is None:
             raise ValueError("the grounded head needs the anchors")
         if self.loss_weights.reg > 0 and regression is not None:
@@ -341,7 +343,10 @@ class VisuomotorRetinaNet(RetinaNet):
             boxes = torch.stack([self.box_coder.decode_single(r.detach(), a) for r, a in zip(regression, anchors)])
         else:
             boxes = torch.stack(anchors)
-        return self.visuomotor(features, encoding, mask, boxes, camera, target_boxes)
+        head = cast(GroundedReachHead, self.visuomotor)
+        joints, logits, cells = head(features, encoding, mask, boxes, camera, target_boxes, class_logits)
+        named = head.named_class_logits(encoding, mask) if head.named_class is not None else None
+        return joints, logits, cells, named
 
     def forward(
         self,
@@ -355,6 +360,7 @@ class VisuomotorRetinaNet(RetinaNet):
         alt_tokens: Tensor | None = None,
         alt_mask: Tensor | None = None,
         target_cells: Tensor | None = None,
+        target_labels: Tensor | None = None,
     ):
         """Training: (losses, joints). Eval: (detections, joints) or, with alt_tokens, (detections,
         joints, joints for alt_tokens) from the same image features (the shuffled-sentence control)."""
@@ -399,8 +405,15 @@ class VisuomotorRetinaNet(RetinaNet):
             joints_pred = None
             if reach:
                 assert tokens is not None and token_mask is not None and joints is not None  # checked and set above
-                joints_pred, logits, cell_logits = self.reach(
-                    features, anchors, outputs.get("bbox_regression"), tokens, token_mask, camera, target_boxes
+                joints_pred, logits, cell_logits, named = self.reach(
+                    features,
+                    anchors,
+                    outputs.get("bbox_regression"),
+                    tokens,
+                    token_mask,
+                    camera,
+                    target_boxes,
+                    outputs.get("cls_logits"),
                 )
                 losses["vis"] = self.visuomotor.compute_loss(joints_pred, joints)
                 if cell_logits is not None:
@@ -412,6 +425,10 @@ class VisuomotorRetinaNet(RetinaNet):
                     assert anchors is not None and target_boxes is not None
                     grounded = cast(GroundedReachHead, self.visuomotor)
                     losses["ground"] = grounded.grounding_loss(logits, anchors, target_boxes)
+                    if named is not None:
+                        if target_labels is None:
+                            raise ValueError("training the class prior needs target_labels")
+                        losses["named"] = grounded.named_class_loss(named, target_labels)
                 if self.grounded and target_boxes is not None:
                     replay = cast(GroundedReachHead, self.visuomotor).replay_loss(
                         target_boxes, camera, joints, target_cells
@@ -419,6 +436,7 @@ class VisuomotorRetinaNet(RetinaNet):
                     if replay is not None:
                         losses["replay"] = replay
             weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis, "cell": w.vis}
+            weight["named"] = w.ground
             # a Tensor, not sum()'s start 0: at least one task is on (set_loss_weights)
             losses["total"] = cast(Tensor, sum(weight[k] * v for k, v in losses.items()))
             return losses, joints_pred
@@ -427,13 +445,14 @@ class VisuomotorRetinaNet(RetinaNet):
         joints_pred = joints_alt = None
         if reach:
             assert tokens is not None and token_mask is not None  # eval: reach means tokens were given
-            joints_pred, _, _ = self.reach(
-                features, anchors, head_outputs["bbox_regression"], tokens, token_mask, camera
+            regression, class_logits = head_outputs["bbox_regression"], head_outputs["cls_logits"]
+            joints_pred, _, _, _ = self.reach(
+                features, anchors, regression, tokens, token_mask, camera, class_logits=class_logits
             )
             if alt_tokens is not None:
                 alt_mask = alt_tokens != 0 if alt_mask is None else alt_mask
-                joints_alt, _, _ = self.reach(
-                    features, anchors, head_outputs["bbox_regression"], alt_tokens, alt_mask, camera
+                joints_alt, _, _, _ = self.reach(
+                    features, anchors, regression, alt_tokens, alt_mask, camera, class_logits=class_logits
                 )
         per_level = [x.size(2) * x.size(3) * self.anchor_generator.num_anchors_per_location()[0] for x in features]
         split_outputs = {k: list(v.split(per_level, dim=1)) for k, v in head_outputs.items()}
@@ -478,6 +497,8 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             replay=config.replay,
             replay_batch=config.replay_batch,
             norm_layer=head_norm_layer(config.norm),
+            num_classes=config.num_classes if config.uses_class_prior else 0,
+            decode=config.decode,
         )
     else:
         visuomotor = VisuomotorHead(

@@ -86,4 +86,5 @@ def to_device(batch: Mapping[str, Any], device: torch.device, grid: tuple[int, i
         "camera": batch["camera"].to(device) if "camera" in batch else None,
         "target_boxes": batch["target_box"].to(device),
         "target_cells": cell_index(batch["target_cell"], grid).to(device),
+        "target_labels": batch["target_label"].to(device),
     }

@@ -32,7 +32,7 @@ from model.vocab import Tokenizer
 STAGE = "train"
 
 
-LOSS_KEYS = ("reg", "cls", "vis", "cell", "ground", "replay", "total")
+LOSS_KEYS = ("reg", "cls", "vis", "cell", "ground", "named", "replay", "total")
 
 
 def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.PathLike) -> Tokenizer:
@@ -194,6 +194,7 @@ def train(
                 camera=inputs["camera"],
                 target_boxes=inputs["target_boxes"],
                 target_cells=inputs["target_cells"],
+                target_labels=inputs["target_labels"],
             )
             if not torch.isfinite(losses["total"]):
                 raise FloatingPointError(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from core.params import Bool, Choice, Float, Int, Nullable, Section, Seq, Spec, Text
-from model.config import BACKBONES, FUSIONS, NORMS, REACHES
+from model.config import BACKBONES, DECODES, FUSIONS, NORMS, REACHES
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
@@ -75,6 +75,8 @@ SECTION: dict[str, Spec] = {
                     "feature_dim": Int(lo=0),
                     "replay": Int(lo=0),
                     "replay_batch": Int(lo=1),
+                    "class_prior": Bool(),
+                    "decode": Choice(DECODES),
                     "camera": Bool(),
                     "visual_nodes": Int(lo=1),
                     "semantic_nodes": Int(lo=1),

@@ -128,3 +128,67 @@ def test_the_cell_head_learns_from_replay_and_its_loss_includes_the_cell() -> No
     assert loss is not None and float(loss.detach()) > 1.0  # cross-entropy over 512 cells is part of it
     with pytest.raises(ValueError, match="regresses"):
         head().set_cell_joints(torch.zeros(512, 6))
+
+
+def test_mode_decoding_gives_one_cells_joints_and_mean_decoding_their_expectation(monkeypatch) -> None:
+    h = cell_head().eval()
+    logits = torch.full((1, 512), -30.0)
+    logits[0, 10], logits[0, 11] = 1.0, 0.9  # two neighbouring cells, nearly tied
+    monkeypatch.setattr(h, "cell_logits", lambda x: logits)
+    mean, _ = h.outputs(torch.zeros(1, 10))
+    h.decode = "mode"
+    mode, _ = h.outputs(torch.zeros(1, 10))
+    assert torch.equal(mode[0], h.cell_joints[10])  # the robot gets joints that reach a cell
+    expected = logits.softmax(1) @ h.cell_joints
+    torch.testing.assert_close(mean, expected)
+    assert not torch.allclose(mean[0], h.cell_joints[10])
+    h.train()  # training always learns through the expectation
+    torch.testing.assert_close(h.outputs(torch.zeros(1, 10))[0], expected)
+
+
+def class_prior_head(decode: str = "mean") -> GroundedReachHead:
+    h = head(camera=False, num_classes=3, decode=decode)
+    h.strides = (8,)
+    assert h.named_class is not None
+    with torch.no_grad():
+        h.named_class.weight.zero_()
+        h.named_class.bias.copy_(torch.tensor([0.0, 20.0, 0.0]))  # every sentence names class 1
+    return h
+
+
+def test_the_class_prior_puts_the_attention_on_anchors_the_detector_scores_as_the_named_class() -> None:
+    torch.manual_seed(0)
+    h = class_prior_head()
+    feats = [torch.rand(1, 16, 2, 3)]
+    n = 2 * 3 * 9
+    class_logits = torch.full((1, n, 3), -8.0)
+    class_logits[0, 5, 1] = 6.0  # a confident detection of the named class
+    class_logits[0, 7, 2] = 6.0  # and one of another class
+    enc, mask = torch.rand(1, 4, 8), torch.ones(1, 4, dtype=torch.bool)
+    logits, _ = h.attend(feats, enc, mask, class_logits)
+    assert int(logits.argmax()) == 5
+    assert logits.softmax(1)[0, 5] > 0.5 > logits.softmax(1)[0, 7]
+    with pytest.raises(ValueError, match="class_logits"):
+        h.attend(feats, enc, mask)
+    # the detector is not trained through the prior
+    class_logits.requires_grad_(True)
+    h.attend(feats, enc, mask, class_logits)[0].sum().backward()
+    assert class_logits.grad is None
+    named = h.named_class_logits(enc, mask)
+    assert float(GroundedReachHead.named_class_loss(named, torch.tensor([1])).detach()) < 1e-3
+
+
+def test_mode_decoding_reads_the_box_of_the_top_anchor() -> None:
+    torch.manual_seed(0)
+    h = class_prior_head("mode").eval()
+    feats = [torch.rand(1, 16, 2, 3)]
+    n = 2 * 3 * 9
+    class_logits = torch.full((1, n, 3), -8.0)
+    class_logits[0, 5, 1] = 6.0
+    boxes = torch.rand(1, n, 4) * 50
+    boxes[..., 2:] += 60
+    enc, mask = torch.rand(1, 4, 8), torch.ones(1, 4, dtype=torch.bool)
+    seen = {}
+    h.geometry = lambda box, camera: seen.setdefault("box", box) * 0 + torch.zeros(1, 4)  # type: ignore[method-assign]
+    h(feats, enc, mask, boxes, None, None, class_logits)
+    torch.testing.assert_close(seen["box"][0], boxes[0, 5])

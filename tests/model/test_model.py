@@ -284,3 +284,26 @@ def test_grounded_head_trains_and_follows_the_camera():
 def test_loss_ground_is_unused_without_the_grounded_head():
     model = build_model(tiny(fusion="pooled", pooled_size=(3, 4), loss_ground=1.0))
     assert model.loss_weights.ground == 0.0
+
+
+def test_the_class_prior_trains_the_named_class_and_is_off_without_the_class_loss():
+    torch.manual_seed(0)
+    cfg = tiny(fusion="grounded", camera=True, fpn_channels=32, loss_ground=1.0, class_prior=True, decode="mode")
+    model = build_model(cfg).train()
+    images, tokens, mask, targets, joints = batch()
+    target_boxes = torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]])
+    kw = {"camera": _camera(2), "target_boxes": target_boxes}
+    losses, _ = model(images, tokens, mask, targets, joints, target_labels=torch.tensor([1, 9]), **kw)
+    assert "named" in losses
+    assert torch.allclose(losses["total"], sum(losses[k] for k in ("reg", "cls", "vis", "ground", "named")))
+    losses["total"].backward()
+    assert model.visuomotor.named_class.weight.grad is not None
+    with pytest.raises(ValueError, match="target_labels"):
+        model(images, tokens, mask, targets, joints, **kw)
+    model.eval()
+    with torch.no_grad():
+        _, a, alt = model(list(images), tokens, mask, camera=_camera(2), alt_tokens=tokens, alt_mask=mask)
+    assert torch.equal(a, alt)
+    # the loss ablation without classes: nothing to read, so no prior (and no error)
+    ablated = build_model(tiny(fusion="grounded", camera=True, fpn_channels=32, class_prior=True, loss_cls=0.0))
+    assert ablated.visuomotor.named_class is None

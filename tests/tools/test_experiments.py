@@ -12,7 +12,6 @@ import pytest
 
 from core.errors import InputError
 from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, run, shared_cache
-from tools import experiments
 from tools.experiments import (
     ABLATION_ROWS,
     EVAL_METRICS,
@@ -23,6 +22,7 @@ from tools.experiments import (
     ablation_table,
     backbone_specs,
     backbone_table,
+    dvc_queue,
     mean_std,
     paper_specs,
     parse_exp_show,
@@ -183,12 +183,12 @@ def test_run_queue_waits_through_a_missing_poll_and_names_failures(monkeypatch):
             _states(("a", "success"), ("b", "failed")),
         ]
     )
-    monkeypatch.setattr(experiments, "show", lambda cwd: next(polls))
-    monkeypatch.setattr(experiments.subprocess, "call", lambda *a, **k: 0)
+    monkeypatch.setattr(dvc_queue, "show", lambda cwd: next(polls))
+    monkeypatch.setattr(dvc_queue.subprocess, "call", lambda *a, **k: 0)
     with pytest.raises(RuntimeError, match=r"\['b'\]"):
-        experiments.run_queue(2, poll_s=0)
+        dvc_queue.run_queue(2, poll_s=0)
     polls = iter([_states(("a", "queued")), _states(("a", "success"))])
-    assert [e.name for e in experiments.run_queue(1, poll_s=0)] == ["a"]
+    assert [e.name for e in dvc_queue.run_queue(1, poll_s=0)] == ["a"]
 
 
 # ----------------------------------------------------------------------------- through DVC

@@ -82,3 +82,53 @@ def test_calibration_of_a_photo_of_another_aspect_is_refused(checkpoint, image, 
     rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(calib), "--out", str(tmp_path / "o.jpg"))
     assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
     assert f"{calib}: image_size: the calibrated photo is 1280 x 960 (aspect 1.333), the image 248 x 136" in err
+
+
+def board_image(calib: dict, size: tuple[int, int] = (990, 540)) -> np.ndarray:
+    """An RGB image of the board as `calib`'s camera sees it: grey table, white sheet, squares
+    (i, j) dark where i + j is even."""
+    from model.predict import project_board_points
+    from tests.fixtures.project import BOARD
+
+    img = np.full((size[1], size[0], 3), 110, np.uint8)
+    n, s, m = BOARD.squares, BOARD.square_size, BOARD.margin
+
+    def fill(x0: float, y0: float, x1: float, y1: float, grey: int) -> None:
+        corners = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]])
+        cv2.fillConvexPoly(img, np.round(project_board_points(calib, corners, size)).astype(np.int32), (grey,) * 3)
+
+    fill(-m, -m, n * s + m, n * s + m, 235)
+    for i in range(n):
+        for j in range(n):
+            if (i + j) % 2 == 0:
+                fill(i * s, j * s, (i + 1) * s, (j + 1) * s, 30)
+    return img
+
+
+@pytest.mark.parametrize("shift_squares", [1, 2])
+def test_a_calibration_whose_board_pose_does_not_fit_the_image_is_refused(checkpoint, tmp_path, capsys, shift_squares):
+    """Issue 20: another photo's camera of the same size placed the grasp elsewhere without a word.
+    A camera two squares to the side sees the squares' parity unchanged: the margin tells it."""
+    from tests.fixtures.cameras import look_at_calibration
+    from tests.fixtures.project import BOARD
+    from tools.predict import board_fit
+
+    own = look_at_calibration(BOARD)
+    other = look_at_calibration(BOARD, (BOARD.square_size * shift_squares, 0.45, 0.35))
+    image = tmp_path / "board.png"
+    cv2.imwrite(str(image), cv2.cvtColor(board_image(own), cv2.COLOR_RGB2BGR))
+    gray = cv2.cvtColor(board_image(own), cv2.COLOR_RGB2GRAY)
+    contrast, margin = board_fit(gray, own, BOARD)
+    assert contrast > 150 and margin > 0.95
+    assert board_fit(gray, other, BOARD) != (contrast, margin)
+    paths = {}
+    for name, calib in (("own", own), ("other", other)):
+        paths[name] = tmp_path / f"{name}.json"
+        paths[name].write_text(json.dumps(calib))
+    rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["other"]))
+    assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
+    assert f"{paths['other']}" in err and "board pose" in err and "not where this calibration places it" in err
+    rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["own"]))
+    assert rc == 0, err
+    rc, _, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["other"]), "--skip-board-check")
+    assert rc == 0, err

@@ -1,0 +1,92 @@
+"""The grounded head's two decodings, side by side on one trained model: the same checkpoint,
+the same validation samples, evaluated once with each.
+
+    python -m bench.decoding                        # models/, mean and mode
+    python -m bench.decoding --checkpoint data/learning/<recipe>/models --max-samples 600
+
+`mean`: the attention-weighted box and the expected joints under the cell distribution (what
+training optimises, and what the MSE rewards: it hedges between candidate blocks); `mode`: the
+top anchor's box and the IK table's joints of the argmax cell (what a robot executes: one block,
+one cell). Runs the evaluate stage's own code (`pipeline.evaluate.run`) into a temporary folder
+per decoding; prints MSE, both controls, mAP, reach success and wrong object per decoding and per
+validation background, and writes them to reports/bench/decoding.json. The detector is the same
+under both, so mAP is too (a check that only the decoding changed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from model.config import DECODES
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "reports" / "bench" / "decoding.json"
+FIELDS = ("mse", "constant_mse", "shuffled_sentence_mse", "map50", "reach_success_rate", "wrong_object_rate")
+
+
+def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
+    """metrics.json's headline and per-background figures of `checkpoint` decoded by `decode`."""
+    import model.checkpoint as checkpoint_module
+    import pipeline.evaluate as evaluate
+    from pipeline.params import backgrounds, ik, load_params
+
+    load = checkpoint_module.load
+
+    def load_decoded(path: str | Path, device: Any = "cpu") -> Any:
+        model = load(checkpoint, device)
+        head = model.visuomotor
+        if not hasattr(head, "decode"):
+            raise SystemExit(f"{checkpoint}: its visuomotor head is not the grounded one (no decodings)")
+        head.decode = decode
+        return model
+
+    params = load_params(backgrounds.SECTION, ik.SECTION, evaluate.evaluate_params.SECTION)
+    if max_samples is not None:
+        params["evaluate"]["max_samples"] = max_samples
+    checkpoint_module.load = load_decoded
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            metrics = evaluate.run(params, models_dir=checkpoint, reports_dir=Path(tmp), progress=False)
+    finally:
+        checkpoint_module.load = load
+    val = metrics["val_split"]
+    return {
+        "val": {k: val[k] for k in ("samples", *FIELDS)},
+        "val_per_background": {bg: {k: row[k] for k in FIELDS} for bg, row in metrics["val_per_background"].items()},
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench.decoding", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
+    ap.add_argument("--decodes", nargs="+", choices=DECODES, default=list(DECODES))
+    ap.add_argument("--max-samples", type=int, help="validation samples (default: params.yaml's evaluate.max_samples)")
+    a = ap.parse_args(argv)
+    results = {d: evaluate_with(d, a.checkpoint, a.max_samples) for d in a.decodes}
+    print(f"{a.checkpoint}: {next(iter(results.values()))['val']['samples']} validation samples")
+    print(f"{'decode':8} {'MSE':>8} {'x const':>8} {'shuf/model':>10} {'mAP@0.5':>8} {'reach':>6} {'wrong':>6}")
+    for d, r in results.items():
+        v = r["val"]
+        print(
+            f"{d:8} {v['mse']:8.5f} {v['mse'] / v['constant_mse']:8.2f} "
+            f"{v['shuffled_sentence_mse'] / v['mse']:10.2f} {v['map50']:8.3f} "
+            f"{v['reach_success_rate']:6.3f} {v['wrong_object_rate']:6.3f}"
+        )
+        for bg, row in r["val_per_background"].items():
+            print(
+                f"  {bg:6} {row['mse']:8.5f} {row['mse'] / row['constant_mse']:8.2f} "
+                f"{row['shuffled_sentence_mse'] / row['mse']:10.2f} {row['map50']:8.3f} "
+                f"{row['reach_success_rate']:6.3f} {row['wrong_object_rate']:6.3f}"
+            )
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps({"checkpoint": str(a.checkpoint), "decodes": results}, indent=2) + "\n")
+    print(f"wrote {OUT.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()

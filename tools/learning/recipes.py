@@ -1,0 +1,172 @@
+"""The learning study's recipes: each params.yaml with a few overrides as dotted keys (`RECIPES`:
+name -> what changes, overrides), and `apply_overrides` that sets them."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+from core.errors import InputError
+
+SHORT_EVAL = {"evaluate.max_samples": 600, "evaluate.train_samples": 300}  # the short probes' evaluation
+# Recipes recorded before the class prior and mode decoding (issue 19, second session) keep them off
+PRE_PRIOR: dict[str, Any] = {"train.visuomotor.class_prior": False, "train.visuomotor.decode": "mean"}
+# The CPU profile before issue 19 (landed at ef8b601): the whole image at 496 x 272, P3-P7 with the
+# paper's anchors scaled, FPN 128, 4-layer heads, batch 2, the grounded head regressing the joints.
+CPU_V1: dict[str, Any] = {
+    "train.frame": "image",
+    "train.input_size": [496, 272],
+    "train.pyramid_levels": 5,
+    "train.head_depth": 4,
+    "train.fpn_channels": 128,
+    "train.batch_size": 2,
+    "train.iterations": 3600,
+    "train.anchors.sizes": [30, 53, 90, 100, 150],
+    "train.anchors.ratios": [0.5, 1.0, 1.5],
+    "train.anchors.scales": [1.0, 1.26, 1.587],
+    "train.anchors.scale_with_input": True,
+    "train.optimizer.lr": 2.0e-4,
+    "train.warmup": 200,
+    "train.visuomotor.reach": "regress",
+    **PRE_PRIOR,
+}
+# name -> (what changes against params.yaml, overrides as dotted keys)
+# Issue 19's candidates, each the board crop + cell head at ~10 minutes of training here
+R18_384: dict[str, Any] = {
+    "train.backbone": "resnet18",
+    "train.input_size": [384, 224],
+    "train.fpn_channels": 96,
+    "train.head_depth": 2,
+    "train.anchors.sizes": [12, 24, 48],
+    **PRE_PRIOR,
+}
+R10_320: dict[str, Any] = {
+    "train.backbone": "resnet10",
+    "train.input_size": [320, 192],
+    "train.fpn_channels": 64,
+    "train.head_depth": 2,
+    "train.anchors.sizes": [10, 20, 40],
+    **PRE_PRIOR,
+}
+RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
+    "r18-384-short": (
+        "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
+        {**R18_384, "train.iterations": 330, "train.warmup": 50, "train.visuomotor.replay_batch": 64, **SHORT_EVAL},
+    ),
+    "r10-320-regress-short": (
+        "r10-320-short with the grounded head regressing the joints (reach: regress) instead of the cell head",
+        {**R10_320, "train.visuomotor.reach": "regress", "train.iterations": 750, "train.warmup": 50, **SHORT_EVAL},
+    ),
+    "r10-320-paper-head-short": (
+        "r10-320-short with the paper's visuomotor head (visual + semantic nodes, 900-900 sigmoid MLP, "
+        "no grounding, no camera)",
+        {
+            **R10_320,
+            "train.visuomotor.fusion": "paper",
+            "train.visuomotor.reach": "regress",
+            "train.visuomotor.camera": False,
+            "train.visuomotor.hidden": [900, 900],
+            "train.loss.ground": 0.0,
+            "train.iterations": 750,
+            "train.warmup": 50,
+            **SHORT_EVAL,
+        },
+    ),
+    "r10-320-short": (
+        "board crop 320 x 192, resnet10, FPN 64, 2-layer heads, P3-P5, batch 8, cell head; 750 iterations (~10 min)",
+        {**R10_320, "train.iterations": 750, "train.warmup": 50, "train.visuomotor.replay_batch": 64, **SHORT_EVAL},
+    ),
+    "r10-320-prior-short": (
+        "r10-320-short with the class prior in the grounding and mode decoding (params.yaml's head)",
+        {
+            **R10_320,
+            "train.visuomotor.class_prior": True,
+            "train.visuomotor.decode": "mode",
+            "train.iterations": 750,
+            "train.warmup": 50,
+            "train.visuomotor.replay_batch": 64,
+            **SHORT_EVAL,
+        },
+    ),
+    "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
+    "params-seed1": (
+        "params.yaml's recipe with train.seed 1 (initial weights, sample order, dropout): beside the "
+        "README's run (seed 0), the spread of two seeds",
+        {"train.seed": 1},
+    ),
+    "fit500": (
+        "params.yaml's recipe on the first 500 training samples only (the fitting milestone; reach etc. of "
+        "the `train` columns are on those 500)",
+        {"train.samples": 500},
+    ),
+    "grounded-camera-1000": (
+        "the CPU profile before issue 19 (cpu-v1), 1000 iterations (13 min)",
+        {**CPU_V1, "train.iterations": 1000, "train.warmup": 100, **SHORT_EVAL},
+    ),
+    "grounded-camera-short": (
+        "cpu-v1 (grounded fusion + camera), 300 iterations",
+        {**CPU_V1, "train.iterations": 300, "train.warmup": 60, **SHORT_EVAL},
+    ),
+    "grounded-nocamera-short": (
+        "cpu-v1's grounded fusion without the camera input, 300 iterations",
+        {**CPU_V1, "train.iterations": 300, "train.warmup": 60, "train.visuomotor.camera": False, **SHORT_EVAL},
+    ),
+    "pooled-paper-head-short": (
+        "the paper's visuomotor head (visual + semantic nodes, 900-900 sigmoid MLP, pyramid "
+        "pooled) with cpu-v1's backbone and optimiser, 300 iterations",
+        {
+            **CPU_V1,
+            "train.iterations": 300,
+            "train.warmup": 60,
+            "train.visuomotor.fusion": "pooled",
+            "train.visuomotor.camera": False,
+            "train.visuomotor.hidden": [900, 900],
+            "train.loss.ground": 0.0,
+            **SHORT_EVAL,
+        },
+    ),
+    "paper-recipe-short": (
+        "the paper's optimisation (Adam 1e-5, batch 1, BN, plateau, anchors not scaled, "
+        "paper head pooled) at cpu-v1's size, 300 iterations",
+        {
+            **CPU_V1,
+            "train.iterations": 300,
+            "train.batch_size": 1,
+            "train.norm": "auto",
+            "train.optimizer": {
+                "name": "adam",
+                "lr": 1.0e-5,
+                "betas": [0.9, 0.999],
+                "eps": 1.0e-9,
+                "weight_decay": 0.0,
+            },
+            "train.warmup": 0,
+            "train.schedule": "plateau",
+            "train.grad_clip": 0.0,
+            "train.anchors.scale_with_input": False,
+            "train.visuomotor.fusion": "pooled",
+            "train.visuomotor.camera": False,
+            "train.visuomotor.hidden": [900, 900],
+            "train.loss.ground": 0.0,
+            "train.smooth_l1_beta": 1.0,
+            **SHORT_EVAL,
+        },
+    ),
+}
+
+
+def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
+    out = copy.deepcopy(dict(params))
+    for key, value in overrides.items():
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise InputError("params.yaml", key, f"no section {p!r}")
+            node = node[p]
+        if parts[-1] not in node:
+            raise InputError("params.yaml", key, "no such key")
+        node[parts[-1]] = copy.deepcopy(value)
+    return out

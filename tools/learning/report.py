@@ -1,0 +1,162 @@
+"""reports/learning.md and reports/learning/curves.png: one row per recorded run, the geometry
+oracle's reference, the per-background tables and the training curves."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from core.errors import InputError
+from core.files import write_text
+from tools.learning.runs import OUT
+
+
+def _ratio(a: Any, b: Any) -> str:
+    return "–" if a is None or b is None or not b else f"{a / b:.2f}"
+
+
+def _f(v: Any, fmt: str = ".4f") -> str:
+    return "–" if v is None else format(v, fmt)
+
+
+def write_report(out_dir: Path = OUT) -> Path:
+    """reports/learning.md and reports/learning/curves.png from every recorded run."""
+    runs = []
+    for p in sorted(out_dir.glob("*/summary.json")):
+        runs.append(json.loads(p.read_text()))
+    if not runs:
+        raise InputError(out_dir, "runs", "none recorded: `python -m tools.learning run RECIPE` first")
+    runs.sort(key=lambda r: r.get("train_seconds") or 0)
+    lines = [
+        "# Learning from random weights: one row per recipe",
+        "",
+        "Written by `python -m tools.learning report` from reports/learning/*/summary.json "
+        "(runs: `python -m tools.learning run RECIPE`, or `record NAME` for the workspace's `dvc repro`). "
+        "Validation = the 3 held-out backgrounds (camera poses never seen in training), the first "
+        "`evaluate.max_samples` validation rows; train = the first `evaluate.train_samples` training rows. "
+        "MSE on joints min/max-normalised over the training split (the original code's; comparable with the "
+        "paper's 0.0347). x const = MSE / constant predictor's; shuffled / model = MSE with every sentence "
+        "replaced by another sample's, over the model's own (1 = the sentence is ignored). "
+        "Wall times on the 2-core CPU of this machine, shared with other work while measured.",
+        "",
+        "| recipe | what changed | iterations | images seen | images/s | train wall | CPU | val samples | val MSE "
+        "| x const | shuffled / model | mAP@0.5 | reach | wrong obj. | train MSE | train x const "
+        "| train shuffled / model | train mAP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        v, t = r["figures"]["val"], r["figures"].get("train", {})
+        wall = r.get("train_seconds")
+        seen = int(r["step"]) * int(r["train"]["batch_size"])
+        rate = "–" if not wall else f"{seen / wall:.2f}"
+        lines.append(
+            f"| {r['recipe']} | {r['what']} | {r['step']} | {seen} | {rate} | "
+            f"{'–' if wall is None else f'{wall / 60:.1f} min'} | {r.get('cpu', '–')} | "
+            f"{v['samples']} | {_f(v['mse'])} | {_ratio(v['mse'], v['constant_mse'])} | "
+            f"{_ratio(v['shuffled_sentence_mse'], v['mse'])} | {_f(v['map50'], '.3f')} | "
+            f"{_f(v['reach_success_rate'], '.3f')} | {_f(v['wrong_object_rate'], '.3f')} | {_f(t.get('mse'))} | "
+            f"{_ratio(t.get('mse'), t.get('constant_mse'))} | {_ratio(t.get('shuffled_sentence_mse'), t.get('mse'))} | "
+            f"{_f(t.get('map50'), '.3f')} |"
+        )
+    oracle = out_dir / "geometry_oracle.json"
+    if oracle.exists():
+        lines += [
+            "",
+            "Reference, perfect grounding (`python -m bench.geometry_oracle`): the head's joints MLP fed the "
+            "TRUE target box of every sample, trained on the training backgrounds (metadata only, no images):",
+            "",
+            "| head | MLP input | frame | val MSE | x const | train x const | reach | median distance | cell accuracy "
+            "| per val background (x const) | per val background (reach) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for o in json.loads(oracle.read_text()):
+            reach = o.get("per_background_reach_success", {})
+            lines.append(
+                f"| {o.get('head', 'regress')} | true box {'+ camera rays' if o['camera'] else 'alone'} "
+                f"({o['steps']} steps of {o['batch']}) | {o.get('frame', 'image')} | "
+                f"{o['val_mse']:.4f} | {o['val_ratio']:.3f} | {o['train_mse'] / o['train_constant_mse']:.3f} | "
+                f"{_f(o.get('val_reach_success'), '.3f')} | {_f(o.get('val_median_distance_mm'), '.1f')} mm | "
+                f"{_f(o.get('val_cell_accuracy'), '.3f')} | "
+                + ", ".join(f"{k} {v:.3f}" for k, v in o["per_background"].items())
+                + " | "
+                + ", ".join(f"{k} {v:.2f}" for k, v in reach.items())
+                + " |"
+            )
+    lines += [
+        "",
+        "Targets (issue: validation, a run of at most 60 min): val MSE <= 0.5 x const; shuffled / model "
+        ">= 1.5; mAP@0.5 >= 0.5; reach >= 0.5, wrong object <= 0.25; fitting (500 training samples): "
+        "train x const <= 0.25 and shuffled / model >= 2.",
+        "",
+        "## Per background",
+        "",
+    ]
+    for r in runs:
+        pb = out_dir / r["recipe"] / "per_background.csv"
+        if not pb.exists():
+            continue
+        df = pd.read_csv(pb)
+        lines += [
+            f"### {r['recipe']}",
+            "",
+            "| split | background | samples | MSE | x const | shuffled / model | mAP@0.5 | reach | wrong obj. |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for row in df.to_dict("records"):
+            lines.append(
+                f"| {row['split']} | {row['background_id']} | {row['samples']} | {row['mse']:.4f} | "
+                f"{_ratio(row['mse'], row['constant_mse'])} | {_ratio(row['shuffled_mse'], row['mse'])} | "
+                f"{_f(None if pd.isna(row['map50']) else row['map50'], '.3f')} | {row['reach_success']:.3f} | "
+                f"{row['wrong_object']:.3f} |"
+            )
+        lines.append("")
+    findings = out_dir / "findings.md"
+    if findings.exists():  # the team's reading of the rows above, written by hand
+        lines += ["## What the rows say", "", findings.read_text().strip(), ""]
+    fig = plot_curves(runs, out_dir / "curves.png")
+    if fig is not None:
+        lines += ["## Learning curves", "", f"![training losses](learning/{fig.name})", ""]
+    path = out_dir.parent / "learning.md"
+    write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
+    """Training losses (dvclive means) of every run: one panel per loss."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = ("vis", "cell", "ground", "cls", "reg")
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6))
+    cmap = plt.get_cmap("tab20")
+    drawn = False
+    handles: dict[str, Any] = {}
+    for i, r in enumerate(runs):  # a recipe keeps its colour in every panel
+        colour = cmap(i % cmap.N)
+        for ax, k in zip(axes, keys):
+            tsv = OUT / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
+            if tsv.exists():
+                df = pd.read_csv(tsv, sep="\t")
+                (line,) = ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2, color=colour)
+                handles.setdefault(r["recipe"], line)
+                drawn = True
+    titles = {"vis": "joints MSE", "cell": "cell cross-entropy", "ground": "grounding loss"}
+    for ax, k in zip(axes, keys):
+        ax.set_title({**titles, "cls": "focal loss", "reg": "smooth L1"}[k])
+        ax.set_xlabel("iteration")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(5, max(1, len(handles))), fontsize=7)
+    fig.tight_layout(rect=(0, 0.06 + 0.03 * (len(handles) // 5), 1, 1))
+    if not drawn:
+        plt.close(fig)
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
