@@ -9,23 +9,22 @@ training optimises, and what the MSE rewards: it hedges between candidate blocks
 top anchor's box and the IK table's joints of the argmax cell (what a robot executes: one block,
 one cell). Runs the evaluate stage's own code (`pipeline.evaluate.run`) into a temporary folder
 per decoding; prints MSE, both controls, mAP, reach success and wrong object per decoding and per
-validation background, and writes them to reports/bench/decoding.json. The detector is the same
-under both, so mAP is too (a check that only the decoding changed).
+validation background, and writes them to reports/bench/decoding.json (`--json PATH` elsewhere).
+The detector is the same under both, so mAP is too (a check that only the decoding changed).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bench.figures import write_figures
 from model.config import DECODES
 
 ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "reports" / "bench" / "decoding.json"
 FIELDS = ("mse", "constant_mse", "shuffled_sentence_mse", "map50", "reach_success_rate", "wrong_object_rate")
 
 
@@ -65,6 +64,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.decoding", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
     ap.add_argument("--decodes", nargs="+", choices=DECODES, default=list(DECODES))
+    ap.add_argument("--json", type=Path, help="where to write the figures (default reports/bench/decoding.json)")
     ap.add_argument("--max-samples", type=int, help="validation samples (default: params.yaml's evaluate.max_samples)")
     a = ap.parse_args(argv)
     results = {d: evaluate_with(d, a.checkpoint, a.max_samples) for d in a.decodes}
@@ -83,9 +83,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f"{row['shuffled_sentence_mse'] / row['mse']:10.2f} {row['map50']:8.3f} "
                 f"{row['reach_success_rate']:6.3f} {row['wrong_object_rate']:6.3f}"
             )
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps({"checkpoint": str(a.checkpoint), "decodes": results}, indent=2) + "\n")
-    print(f"wrote {OUT.relative_to(ROOT)}")
+    path = write_figures("decoding", {"checkpoint": str(a.checkpoint), "decodes": results}, a.json)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from bench.figures import write_figures
+
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = ("native", "Nehalem", "Sandybridge", "Haswell", "Nehalem-native", "cv2-unoptimized", "cv2-1thread")
 
@@ -112,7 +114,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ids", nargs="+", default=["bg00", "bg13"])
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS))
-    ap.add_argument("--json", type=Path, default=ROOT / "reports/bench/float_paths.json")
+    ap.add_argument("--json", type=Path, help="where to write the figures (default reports/bench/float_paths.json)")
     a = ap.parse_args()
     from tools.learning import cpu_name  # the CPU, named as the learning report names it
 
@@ -129,9 +131,8 @@ def main() -> None:
             f"{s:18} {'same' if r['json_equal'] else 'differs':8} {'same' if r['png_equal'] else 'differs':8} "
             f"{r['max_rel']:16.2e}  {r['where'][:34]:34} {r['ik_max_abs_rad']:15.2e}"
         )
-    a.json.parent.mkdir(parents=True, exist_ok=True)
-    a.json.write_text(json.dumps({"cpu": cpu_name(), "ids": a.ids, "settings": rows}, indent=2) + "\n")
-    print(f"wrote {a.json}")
+    path = write_figures("float_paths", {"cpu": cpu_name(), "ids": a.ids, "settings": rows}, a.json)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

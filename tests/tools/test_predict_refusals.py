@@ -113,11 +113,16 @@ def test_a_calibration_whose_board_pose_does_not_fit_the_image_is_refused(checkp
     from tests.fixtures.project import BOARD
     from tools.predict import board_fit
 
-    own = look_at_calibration(BOARD)
-    other = look_at_calibration(BOARD, (BOARD.square_size * shift_squares, 0.45, 0.35))
+    own = look_at_calibration(BOARD)  # a 1920 x 1080 photo's camera
+    # the same camera with the board moved by `shift_squares` squares along its x axis: it places
+    # square (i, j) where the image shows square (i + shift_squares, j)
+    rotation = cv2.Rodrigues(np.asarray(own["rvec"]))[0]
+    shift = rotation @ np.array([BOARD.square_size * shift_squares, 0.0, 0.0])
+    other = {**own, "tvec": (np.asarray(own["tvec"]) + shift).tolist()}
+    rgb = board_image(own, (960, 540))  # the photo resized, as predict's images are
     image = tmp_path / "board.png"
-    cv2.imwrite(str(image), cv2.cvtColor(board_image(own), cv2.COLOR_RGB2BGR))
-    gray = cv2.cvtColor(board_image(own), cv2.COLOR_RGB2GRAY)
+    cv2.imwrite(str(image), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     contrast, margin = board_fit(gray, own, BOARD)
     assert contrast > 150 and margin > 0.95
     assert board_fit(gray, other, BOARD) != (contrast, margin)
@@ -126,8 +131,10 @@ def test_a_calibration_whose_board_pose_does_not_fit_the_image_is_refused(checkp
         paths[name] = tmp_path / f"{name}.json"
         paths[name].write_text(json.dumps(calib))
     rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["other"]))
-    assert rc == 2 and stdout == "" and len(err.splitlines()) == 1
-    assert f"{paths['other']}" in err and "board pose" in err and "not where this calibration places it" in err
+    refusals = [line for line in err.splitlines() if not line.startswith("note:")]  # the resize note stays
+    assert rc == 2 and stdout == "" and len(refusals) == 1
+    assert f"{paths['other']}" in refusals[0] and "board pose" in refusals[0]
+    assert "not where this calibration places it" in refusals[0]
     rc, stdout, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["own"]))
     assert rc == 0, err
     rc, _, err = _predict(capsys, checkpoint, image, "--calibration", str(paths["other"]), "--skip-board-check")
