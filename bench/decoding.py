@@ -7,10 +7,11 @@ the same validation samples, evaluated once with each.
 `mean`: the attention-weighted box and the expected joints under the cell distribution (what
 training optimises, and what the MSE rewards: it hedges between candidate blocks); `mode`: the
 top anchor's box and the IK table's joints of the argmax cell (what a robot executes: one block,
-one cell). Runs the evaluate stage's own code (`pipeline.evaluate.run`) into a temporary folder
-per decoding; prints MSE, both controls, mAP, reach success and wrong object per decoding and per
-validation background, and writes them to reports/bench/decoding.json (`--json PATH` elsewhere).
-The detector is the same under both, so mAP is too (a check that only the decoding changed).
+one cell). Runs the evaluate stage's own code (`pipeline.evaluate.run`) on a copy of the model
+file whose config names the decoding, into a temporary folder per decoding; prints MSE, both
+controls, mAP, reach success and wrong object per decoding and per validation background, and
+writes them to reports/bench/decoding.json (`--json PATH` elsewhere). The detector is the same
+under both, so mAP is too (a check that only the decoding changed).
 """
 
 from __future__ import annotations
@@ -28,31 +29,30 @@ ROOT = Path(__file__).resolve().parents[1]
 FIELDS = ("mse", "constant_mse", "shuffled_sentence_mse", "map50", "reach_success_rate", "wrong_object_rate")
 
 
+def decoded_copy(checkpoint: Path, decode: str, out_dir: Path) -> Path:
+    """A copy of the model file whose config decodes the grounded head by `decode` (same weights)."""
+    from model.checkpoint import MODEL_FILE, read_record, save_record
+
+    src = checkpoint / MODEL_FILE if checkpoint.is_dir() else checkpoint
+    record = read_record(src)
+    if record["config"].get("fusion") != "grounded":
+        raise SystemExit(f"{src}: fusion {record['config'].get('fusion')!r}: only the grounded head has decodings")
+    out_dir.mkdir(parents=True)
+    save_record(out_dir / MODEL_FILE, {**record, "config": {**record["config"], "decode": decode}})
+    return out_dir
+
+
 def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
     """metrics.json's headline and per-background figures of `checkpoint` decoded by `decode`."""
-    import model.checkpoint as checkpoint_module
     import pipeline.evaluate as evaluate
     from pipeline.params import backgrounds, ik, load_params
-
-    load = checkpoint_module.load
-
-    def load_decoded(path: str | Path, device: Any = "cpu") -> Any:
-        model = load(checkpoint, device)
-        head = model.visuomotor
-        if not hasattr(head, "decode"):
-            raise SystemExit(f"{checkpoint}: its visuomotor head is not the grounded one (no decodings)")
-        head.decode = decode
-        return model
 
     params = load_params(backgrounds.SECTION, ik.SECTION, evaluate.evaluate_params.SECTION)
     if max_samples is not None:
         params["evaluate"]["max_samples"] = max_samples
-    checkpoint_module.load = load_decoded
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            metrics = evaluate.run(params, models_dir=checkpoint, reports_dir=Path(tmp), progress=False)
-    finally:
-        checkpoint_module.load = load
+    with tempfile.TemporaryDirectory() as tmp:
+        models = decoded_copy(checkpoint, decode, Path(tmp) / "models")
+        metrics = evaluate.run(params, models_dir=models, reports_dir=Path(tmp) / "reports", progress=False)
     val = metrics["val_split"]
     return {
         "val": {k: val[k] for k in ("samples", *FIELDS)},

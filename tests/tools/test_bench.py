@@ -92,3 +92,18 @@ def test_write_figures_default_path(tmp_path, monkeypatch):
     out = figures.write_figures("loader_speed", {"images_per_s": 1.0})
     assert out == tmp_path / "reports" / "bench" / "loader_speed.json"
     assert json.loads(out.read_text())["figures"] == {"images_per_s": 1.0}
+
+
+def test_grounding_error_classes():
+    """bench.grounding_errors tells the block attended from the cell picked."""
+    from bench.grounding_errors import CLASSES, classify
+
+    target = np.array([[10.0, 10.0, 20.0, 20.0]])
+    other = np.array([[30.0, 10.0, 40.0, 20.0]])
+    near_target = np.array([[11.0, 10.0, 21.0, 20.0]])  # IoU 0.82 with the target
+    assert classify(near_target, target, other, (1, 2, 3), (1, 2, 3)) == CLASSES[0]
+    assert classify(near_target, target, other, (1, 2, 4), (1, 2, 3)) == "right block, wrong level"
+    assert classify(near_target, target, other, (2, 2, 3), (1, 2, 3)) == "right block, wrong x-y"
+    assert classify(other + 1, target, other, (1, 2, 3), (1, 2, 3)) == "other block"
+    assert classify(np.array([[60.0, 60.0, 70.0, 70.0]]), target, other, (1, 2, 3), (1, 2, 3)) == "no block"
+    assert classify(near_target, target, other[:0], (1, 2, 3), (1, 2, 3)) == CLASSES[0]  # a lone block

@@ -1,0 +1,147 @@
+"""Where the grounded head's reaches go wrong: the block it attends to, then the cell it picks.
+
+    python -m bench.grounding_errors                      # models/, the first 600 validation samples
+    python -m bench.grounding_errors --checkpoint data/learning/<recipe>/models --max-samples 1500
+
+For each validation sample (the shards' seeded order, as evaluate takes them) the model runs with
+its sentence; the grounded head's attention logits and cell logits are read at its output. The
+attended box is the top anchor's (what `decode: mode` uses), decoded by the box regression. Each
+sample falls in one class:
+
+- `right block, right cell`: the attended box overlaps the target's box by IoU >= 0.5 and the
+  argmax cell is the target's;
+- `right block, wrong level` / `right block, wrong x-y`: the box is the target's, the cell is not
+  (its level only / its square);
+- `other block`: the attended box overlaps another block of the scene better than the target;
+- `no block`: it overlaps no block by IoU >= 0.5.
+
+Prints the share of each class, per validation background too, and writes them to
+reports/bench/grounding_errors.json (`--json PATH` elsewhere). Tells a grounding error (which block)
+from a geometry error (which cell of the right block), the two causes of a missed reach.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.figures import write_figures
+
+ROOT = Path(__file__).resolve().parents[1]
+CLASSES = ("right block, right cell", "right block, wrong level", "right block, wrong x-y", "other block", "no block")
+MATCH_IOU = 0.5
+
+
+def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell: tuple, true_cell: tuple) -> str:
+    """One sample's class (CLASSES) from the attended box, the target's box, the other blocks'
+    boxes [K, 4] and the argmax / true cells (x, y, z)."""
+    from model.metrics import box_iou
+
+    on_target = float(box_iou(attended, target)[0, 0])
+    on_other = float(box_iou(attended, others).max()) if len(others) else 0.0
+    if on_target >= MATCH_IOU and on_target >= on_other:
+        if tuple(cell) == tuple(true_cell):
+            return CLASSES[0]
+        return CLASSES[1] if tuple(cell[:2]) == tuple(true_cell[:2]) else CLASSES[2]
+    return CLASSES[3] if on_other >= MATCH_IOU else CLASSES[4]
+
+
+def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) -> list[dict[str, Any]]:
+    """Per validation sample: background, attended box, target box, the other blocks' boxes,
+    argmax and true cell."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from model.checkpoint import load
+    from model.data import ShardDataset, collate
+    from model.grounding import GroundedReachHead
+
+    model = load(checkpoint)
+    if not isinstance(model.visuomotor, GroundedReachHead):
+        raise SystemExit(f"{checkpoint}: fusion {model.config.fusion!r}: only the grounded head attends to a block")
+    cfg = model.config
+    dataset = ShardDataset(
+        ROOT / "data" / "shards",
+        "val",
+        input_size=cfg.input_size,
+        tokenizer=model.tokenizer,
+        shuffle=False,
+        rows=range(max_samples),
+        crop=cfg.board_region(),
+    )
+    captured: list[tuple[Any, ...]] = []
+
+    def keep(module: Any, args: tuple[Any, ...], output: tuple[Any, ...]) -> None:
+        boxes, (_, logits, cells) = args[3], output
+        top = logits.argmax(1)
+        captured.append((boxes[torch.arange(len(boxes)), top].numpy(), cells.argmax(1).numpy()))
+
+    hook = model.visuomotor.register_forward_hook(keep)
+    levels, squares = cfg.levels, cfg.squares
+    rows: list[dict[str, Any]] = []
+    with torch.inference_mode():
+        for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collate):
+            captured.clear()
+            camera = batch["camera"] if "camera" in batch else None
+            model(list(batch["image"]), batch["tokens"], batch["token_mask"], camera=camera)
+            (boxes, cells) = captured[0]
+            for k in range(len(boxes)):
+                target = batch["target_box"][k].numpy().reshape(1, 4)
+                blocks = batch["boxes"][k].numpy().reshape(-1, 4)
+                others = blocks[[not np.allclose(b, target[0], atol=1e-3) for b in blocks]]
+                c = int(cells[k])
+                rows.append(
+                    {
+                        "background": batch["sample_id"][k].split("_")[1],
+                        "attended": boxes[k].reshape(1, 4),
+                        "target": target,
+                        "others": others,
+                        "cell": (c // (squares * levels), (c // levels) % squares, c % levels),
+                        "true_cell": tuple(int(v) for v in batch["target_cell"][k]),
+                    }
+                )
+    hook.remove()
+    return rows
+
+
+def shares(classes: Sequence[str]) -> dict[str, float]:
+    counts = Counter(classes)
+    return {c: counts[c] / max(1, len(classes)) for c in CLASSES}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench.grounding_errors", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
+    ap.add_argument("--max-samples", type=int, default=600)
+    ap.add_argument(
+        "--json", type=Path, help="where to write the figures (default reports/bench/grounding_errors.json)"
+    )
+    a = ap.parse_args(argv)
+    rows = attended_and_cells(a.checkpoint, a.max_samples)
+    per_bg: dict[str, list[str]] = defaultdict(list)
+    every = []
+    for r in rows:
+        c = classify(r["attended"], r["target"], r["others"], r["cell"], r["true_cell"])
+        per_bg[r["background"]].append(c)
+        every.append(c)
+    figures = {
+        "samples": len(rows),
+        "all": shares(every),
+        "per_background": {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())},
+    }
+    print(f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}")
+    print(f"{'':26} {'all':>6} " + " ".join(f"{bg:>6}" for bg in figures["per_background"]))
+    for c in CLASSES:
+        cols = " ".join(f"{v[c]:6.3f}" for v in figures["per_background"].values())
+        print(f"{c:26} {figures['all'][c]:6.3f} {cols}")
+    path = write_figures("grounding_errors", figures, a.json)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
