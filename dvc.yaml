@@ -6,7 +6,7 @@ stages:
   check_params:
     # every key of params.yaml checked after each edit of it, also when no other stage reruns;
     # no stage depends on its output
-    cmd: python -m pipeline.check_params
+    cmd: python -m pipeline.check_params --out data/params/checked.json
     deps:
       - params.yaml
       - pipeline/check_params.py
@@ -25,7 +25,7 @@ stages:
     outs:
       - data/params/checked.json
   etr:
-    cmd: python -m pipeline.etr
+    cmd: python -m pipeline.etr --out data/etr
     deps:
       - inputs/etr        # a real treebank goes here (etr.source: inputs/etr)
       - pipeline/etr.py
@@ -54,13 +54,13 @@ stages:
       - data/etr
   backgrounds:
     # Real photos: put them in inputs/photos and set backgrounds.source: inputs/photos
-    cmd: python -m pipeline.backgrounds
+    cmd: python -m pipeline.backgrounds --out data/backgrounds
     deps:
       - inputs/photos
       - pipeline/backgrounds.py
       - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
       - core/floatpaths.py
-      - datagen/scenery
+      - datagen/backgrounds
       - core/board.py
       - core/camera.py
       - core/cli.py
@@ -93,7 +93,7 @@ stages:
     # undistortion and PnP from its own photo, so a changed photo recalibrates only itself
     foreach: ${backgrounds.ids}
     do:
-      cmd: python -m pipeline.calibrate ${item}
+      cmd: python -m pipeline.calibrate --backgrounds data/backgrounds --out data/calibration ${item}
       deps:
         - pipeline/calibrate.py
         - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
@@ -121,7 +121,9 @@ stages:
     # one stage per background: a changed photo or calibration re-renders only its own samples
     foreach: ${backgrounds.ids}
     do:
-      cmd: python -m pipeline.render --background ${item}
+      cmd: >-
+        python -m pipeline.render --etr data/etr --calibration data/calibration --out data/renders
+        --background ${item}
       deps:
         - pipeline/render.py
         - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
@@ -161,12 +163,12 @@ stages:
       outs:
         - data/renders/${item}.parquet
   ik:
-    cmd: python -m pipeline.ik
+    cmd: python -m pipeline.ik --etr data/etr --out data/ik --report reports/ik.png
     deps:
       - pipeline/ik.py
       - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
       - core/floatpaths.py
-      - datagen/robot
+      - datagen/ik
       - core/blocks.py
       - core/board.py
       - core/cli.py
@@ -198,7 +200,9 @@ stages:
       - reports/ik.png:
           cache: false
   shards:
-    cmd: python -m pipeline.shards
+    cmd: >-
+      python -m pipeline.shards --etr data/etr --renders data/renders --ik data/ik --calibration data/calibration
+      --out data/shards
     deps:
       - pipeline/shards.py
       - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
@@ -240,14 +244,18 @@ stages:
       - data/shards
   train:
     # torchrun --nproc_per_node N -m pipeline.train for DDP; the resume state persists across runs
-    cmd: python -m pipeline.train
+    cmd: >-
+      python -m pipeline.train --shards data/shards --ik-grid data/ik/grid.parquet --models models
+      --state data/train --live metrics/train
     deps:
       - pipeline/train.py
       - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
       - core/floatpaths.py
+      - model/batch.py
       - model/checkpoint.py
       - model/config.py
       - model/data.py
+      - model/detector.py
       - model/grounding.py
       - model/language.py
       - model/network.py
@@ -296,16 +304,20 @@ stages:
           cache: false
           persist: true
   evaluate:
-    cmd: python -m pipeline.evaluate
+    cmd: >-
+      python -m pipeline.evaluate --shards data/shards --models models --etr data/etr --ik data/ik
+      --calibration data/calibration --reports reports
     deps:
       - pipeline/evaluate.py
       - pipeline/__init__.py   # pins the float path (core/floatpaths.py)
       - core/floatpaths.py
-      - datagen/robot
+      - datagen/ik
       - evaluation
+      - model/batch.py
       - model/checkpoint.py
       - model/config.py
       - model/data.py
+      - model/detector.py
       - model/grounding.py
       - model/language.py
       - model/metrics.py

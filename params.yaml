@@ -101,7 +101,7 @@ ik:
   hover: {B: 0.08, C: 0.03}              # steps B and C: grasp point this high above the target (m); D: on it
   reach_tol: 0.001                       # reachable = final (step D) grasp-site error <= this (m)
   workers: 2                             # processes for `actual` (per-sample) solves; grid runs in one
-  solver:                # datagen.robot.IKSettings: mink + DAQP, position exact, orientation soft
+  solver:                # datagen.ik.IKSettings: mink + DAQP, position exact, orientation soft
     orientation_cost: 0.05               # grasp from above: fingers along `approach` (a soft task)
     approach: [0, 0, -1]                 # finger axis target in the torso frame: straight down
     posture_cost: 0.05                   # soft pull to `posture` (step A) or to the previous step's angles (B-D)

@@ -45,6 +45,7 @@ def decoded_copy(checkpoint: Path, decode: str, out_dir: Path) -> Path:
 def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
     """metrics.json's headline and per-background figures of `checkpoint` decoded by `decode`."""
     import pipeline.evaluate as evaluate
+    from core.workspace import stage_paths
     from pipeline.params import backgrounds, ik, load_params
 
     params = load_params(backgrounds.SECTION, ik.SECTION, evaluate.evaluate_params.SECTION)
@@ -52,7 +53,17 @@ def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dic
         params["evaluate"]["max_samples"] = max_samples
     with tempfile.TemporaryDirectory() as tmp:
         models = decoded_copy(checkpoint, decode, Path(tmp) / "models")
-        metrics = evaluate.run(params, models_dir=models, reports_dir=Path(tmp) / "reports", progress=False)
+        inputs = stage_paths("evaluate")
+        metrics = evaluate.run(
+            params,
+            inputs["shards"],
+            models,
+            inputs["etr"],
+            inputs["ik"],
+            inputs["calibration"],
+            Path(tmp) / "reports",
+            progress=False,
+        )
     val = metrics["val_split"]
     return {
         "val": {k: val[k] for k in ("samples", *FIELDS)},

@@ -42,11 +42,9 @@ if setting == "cv2-unoptimized":
 if setting == "cv2-1thread":
     cv2.setNumThreads(1)
 import pipeline.calibrate as calibrate
-calibrate.OUT = Path(out) / "calibration"
-calibrate.OUT.mkdir(parents=True)
-calibrate.main(ids)
-from datagen.robot import Robot
-from datagen.robot.grasp import IKParams, solve_grid
+calibrate.main(["--backgrounds", "data/backgrounds", "--out", str(Path(out) / "calibration"), *ids])
+from datagen.ik import Robot
+from datagen.ik.grasp import IKParams, solve_grid
 from pipeline.params import backgrounds, ik, load_params, render
 params = load_params(backgrounds.SECTION, render.SECTION, ik.SECTION)
 solve_grid(Robot.from_params(params), IKParams.from_params(params)).to_pickle(Path(out) / "grid.pkl")

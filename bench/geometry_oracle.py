@@ -68,7 +68,7 @@ def reach(joints_norm, cells, lower, upper, board):
     import numpy as np
 
     from core.joints import denormalise
-    from datagen.robot import Robot
+    from datagen.ik import Robot
 
     robot = Robot(board)
     q = denormalise(np.asarray(joints_norm, float), lower, upper)
@@ -105,9 +105,9 @@ def run(
         8, 9, 8, input_size, image_size, hidden=(256, 256), camera=camera, reach=head_kind, levels=board.levels
     )
     if head_kind == "cell":
-        from pipeline.train import cell_table
+        from datagen.shards.inputs import cell_joints
 
-        head.set_cell_joints(cell_table(ik_grid, board.squares, board.levels, lower, upper))
+        head.set_cell_joints(torch.from_numpy(cell_joints(ik_grid, board.squares, board.levels, lower, upper)))
     grid = (board.squares, board.levels)
     ctr_idx = cell_index(torch.from_numpy(celltr), grid)
     gtr, gva = head.geometry(btr, ctr).detach(), head.geometry(bva, cva).detach()

@@ -57,13 +57,16 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
     import torch
     from torch.utils.data import DataLoader
 
+    from model.batch import collate
     from model.checkpoint import load
-    from model.data import ShardDataset, collate
+    from model.data import ShardDataset
     from model.grounding import GroundedReachHead
 
     model = load(checkpoint)
     if not isinstance(model.visuomotor, GroundedReachHead):
-        raise SystemExit(f"{checkpoint}: fusion {model.config.fusion!r}: only the grounded head attends to a block")
+        raise SystemExit(
+            f"{checkpoint}: fusion {model.config.visuomotor.fusion!r}: only the grounded head attends to a block"
+        )
     cfg = model.config
     dataset = ShardDataset(
         ROOT / "data" / "shards",
@@ -82,7 +85,7 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
         captured.append((boxes[torch.arange(len(boxes)), top].numpy(), cells.argmax(1).numpy()))
 
     hook = model.visuomotor.register_forward_hook(keep)
-    levels, squares = cfg.levels, cfg.squares
+    levels, squares = cfg.board.levels, cfg.board.squares
     rows: list[dict[str, Any]] = []
     with torch.inference_mode():
         for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collate):
@@ -129,16 +132,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         c = classify(r["attended"], r["target"], r["others"], r["cell"], r["true_cell"])
         per_bg[r["background"]].append(c)
         every.append(c)
-    figures = {
-        "samples": len(rows),
-        "all": shares(every),
-        "per_background": {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())},
-    }
+    overall = shares(every)
+    per_background = {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())}
+    figures = {"samples": len(rows), "all": overall, "per_background": per_background}
     print(f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}")
-    print(f"{'':26} {'all':>6} " + " ".join(f"{bg:>6}" for bg in figures["per_background"]))
+    print(f"{'':26} {'all':>6} " + " ".join(f"{bg:>6}" for bg in per_background))
     for c in CLASSES:
-        cols = " ".join(f"{v[c]:6.3f}" for v in figures["per_background"].values())
-        print(f"{c:26} {figures['all'][c]:6.3f} {cols}")
+        cols = " ".join(f"{v[c]:6.3f}" for v in per_background.values())
+        print(f"{c:26} {overall[c]:6.3f} {cols}")
     path = write_figures("grounding_errors", figures, a.json)
     print(f"wrote {path}")
 

@@ -16,28 +16,30 @@ import pandas as pd
 
 from bench.figures import write_figures
 from core.noise import NoiseRanges
-from datagen import robot as rb
-from pipeline import ik
+from core.tables import LAYOUTS_NAME, SAMPLES_NAME
+from core.workspace import stage_paths
+from datagen import ik as nico
 from pipeline.params.all_sections import load_all_params
 
 
 def main(n: int = 600, json_path: Path | None = None) -> None:
     params = load_all_params()
-    p = rb.IKParams.from_params(params)
-    robot = rb.Robot.from_params(params)
+    p = nico.IKParams.from_params(params)
+    robot = nico.Robot.from_params(params)
     t = time.perf_counter()
-    grid = rb.solve_grid(robot, p, progress=False)
+    grid = nico.solve_grid(robot, p, progress=False)
     t_grid = time.perf_counter() - t
-    s = rb.summarise(grid, robot.board.levels)
+    s = nico.summarise(grid, robot.board.levels)
     print(f"grid: 512 cells x 4 steps in {t_grid:.2f} s ({s['reachable']}/512 reachable)")
     figures: dict[str, Any] = {
         "grid": {"cells": 512, "steps": 4, "seconds": t_grid, "reachable": s["reachable"]},
         "actual": [],
     }
-    samples = pd.read_parquet(ik.SAMPLES)
+    etr = stage_paths("ik")["etr"]  # the workspace's etr tables, as dvc.yaml gives them to ik
+    samples = pd.read_parquet(etr / SAMPLES_NAME)
     samples = samples[samples["variant"] > 0].iloc[:n]  # noisy ones: each is a fresh solve
-    layouts = pd.read_parquet(ik.LAYOUTS)
-    targets = rb.actual_targets(
+    layouts = pd.read_parquet(etr / LAYOUTS_NAME)
+    targets = nico.actual_targets(
         samples,
         layouts,
         robot.board,
@@ -46,9 +48,9 @@ def main(n: int = 600, json_path: Path | None = None) -> None:
     )
     rates = {}
     for workers in sorted({1, p.workers}):
-        pw = rb.IKParams(**{**p.__dict__, "workers": workers})
+        pw = nico.IKParams(**{**p.__dict__, "workers": workers})
         t = time.perf_counter()
-        rb.solve_actual(robot, pw, targets, grid, progress=False)
+        nico.solve_actual(robot, pw, targets, grid, progress=False)
         dt = time.perf_counter() - t
         rates[workers] = len(targets) / dt
         print(

@@ -33,8 +33,9 @@ from bench.figures import write_figures
 from core import blocks, nico_arm
 from core.rng import rng_for
 from core.shards import read_manifest, shard_files
+from datagen.shards.build import build_shards
 from model import data
-from pipeline import shards
+from model.batch import collate
 from pipeline.params.all_sections import load_all_params
 
 W, H = 990, 540
@@ -135,7 +136,7 @@ def build_synthetic(root: Path, n: int, quality: int, seed: int) -> Path:
     pd.DataFrame(grid).to_parquet(root / "ik" / "grid.parquet", index=False)
     params = load_all_params()
     params = {**params, "backgrounds": {**params["backgrounds"], "ids": bgs}, "ik": {"target": "grid"}}
-    shards.run(
+    build_shards(
         params,
         etr_dir=root / "etr",
         renders_dir=root / "renders",
@@ -152,7 +153,7 @@ def loader_rate(shard_dir: Path, split: str, size: tuple[int, int] | None, worke
 
     ds = data.ShardDataset(shard_dir, split, input_size=size, shuffle=True, seed=0)
     loader = DataLoader(
-        ds, batch_size=1, num_workers=workers, collate_fn=data.collate, prefetch_factor=4 if workers else None
+        ds, batch_size=1, num_workers=workers, collate_fn=collate, prefetch_factor=4 if workers else None
     )
     warm, count, t0 = 2 * max(1, workers), 0, None
     for i, _batch in enumerate(loader):

@@ -21,7 +21,7 @@ import numpy as np
 
 from bench.figures import write_figures
 from core.blocks import COLOUR_RGB
-from datagen import render as ar
+from datagen import render as ar_render
 from pipeline.params.all_sections import load_all_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,7 +30,7 @@ FULL_SET = 37_500
 BACKGROUNDS = 15
 
 
-def load_inputs(cfg: ar.RenderConfig, seed: int, n: int):
+def load_inputs(cfg: ar_render.RenderConfig, seed: int, n: int):
     """(photo, calibration, specs, where) from the pipeline's data or from test fixtures."""
     import cv2
     import pandas as pd
@@ -40,10 +40,10 @@ def load_inputs(cfg: ar.RenderConfig, seed: int, n: int):
     if (etr / "samples.parquet").exists() and jsons:
         bg = jsons[0].stem
         photo = cast(np.ndarray, cv2.imread(str(cal / f"{bg}.png")))  # cv2 stubs: imread may give None
-        calib = ar.read_calibration(jsons[0], photo.shape)
+        calib = ar_render.photo_calibration(jsons[0], photo.shape)
         samples = pd.read_parquet(etr / "samples.parquet")
-        blocks = ar.layout_blocks(pd.read_parquet(etr / "layouts.parquet"), cfg.board)
-        specs = ar.sample_specs(samples[samples.background_id == bg].iloc[:n], blocks)
+        blocks = ar_render.layout_blocks(pd.read_parquet(etr / "layouts.parquet"), cfg.board)
+        specs = ar_render.sample_specs(samples[samples.background_id == bg].iloc[:n], blocks)
         return photo, calib, specs, f"data/etr + data/calibration/{bg}"
     from tests.fixtures.render import fixture_camera, fixture_photo
 
@@ -55,7 +55,7 @@ def load_inputs(cfg: ar.RenderConfig, seed: int, n: int):
         k = int(np.clip(rng.poisson(4.5), 2, 12))
         cells = rng.choice(64, size=k, replace=False)
         sample_blocks = tuple(
-            ar.BlockSpec(
+            ar_render.BlockSpec(
                 j,
                 ["cube", "prism"][int(rng.random() < 0.1)],
                 list(COLOUR_RGB)[rng.integers(8)],
@@ -65,8 +65,8 @@ def load_inputs(cfg: ar.RenderConfig, seed: int, n: int):
             )
             for j, c in enumerate(cells)
         )
-        specs.append(ar.SampleSpec(f"B{i:05d}_fx_v{i % 4}", i % 4, 0, sample_blocks))
-    return photo, ar.Calibration(K, rvec, tvec, (1920, 1080)), specs, "test fixtures"
+        specs.append(ar_render.SampleSpec(f"B{i:05d}_fx_v{i % 4}", i % 4, 0, sample_blocks))
+    return photo, ar_render.Calibration(K, rvec, tvec, (1920, 1080)), specs, "test fixtures"
 
 
 def main() -> None:
@@ -83,7 +83,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     params = load_all_params(REPO / "params.yaml")
-    cfg = ar.RenderConfig.from_params(params)
+    cfg = ar_render.RenderConfig.from_params(params)
     seed = int(params["seed"])
     photo, calib, specs, where = load_inputs(cfg, seed, max(args.samples, args.pool_samples))
     mean_blocks, load = np.mean([len(s.blocks) for s in specs]), os.getloadavg()[0]
@@ -93,7 +93,7 @@ def main() -> None:
         f"load average {load:.1f} (the machine is shared: absolute times vary)"
     )
 
-    r = ar.shared_renderer(cfg, seed)
+    r = ar_render.shared_renderer(cfg, seed)
     r.set_background(photo, calib.K, calib.rvec, calib.tvec)
     for s in specs[:5]:  # warm-up: shader compilation, mesh uploads
         r.render(s)
@@ -154,7 +154,7 @@ def main() -> None:
 
     n = min(args.pool_samples, len(specs))
     t0 = time.perf_counter()
-    it = ar.render_samples(cfg, seed, photo, calib, specs[:n], workers=args.workers)
+    it = ar_render.render_samples(cfg, seed, photo, calib, specs[:n], workers=args.workers)
     next(it)
     t_first = time.perf_counter() - t0
     t1 = time.perf_counter()

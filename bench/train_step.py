@@ -38,14 +38,14 @@ def build(backbone: str, variant: str, size: tuple[int, int], device):
     """(model, optimiser, step function) for one variant: retinanet | paper | pooled."""
     import torch
 
-    from model.config import ModelConfig
+    from model.config import ModelConfig, VisuomotorConfig
     from model.network import build_baseline_retinanet, build_model
     from model.training import TrainParams, make_optimizer
     from pipeline.params.all_sections import load_all_params
 
     torch.manual_seed(0)
     fusion = "pooled" if variant == "pooled" else "paper"
-    cfg = ModelConfig(backbone=backbone, input_size=size, vocab_size=200, fusion=fusion)
+    cfg = ModelConfig(backbone=backbone, input_size=size, vocab_size=200, visuomotor=VisuomotorConfig(fusion=fusion))
     model = (build_baseline_retinanet(cfg) if variant == "retinanet" else build_model(cfg)).to(device).train()
     opt = make_optimizer(model, TrainParams.from_params(load_all_params()["train"]))  # the stage's optimiser
     w, h = size
@@ -144,6 +144,7 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
 
     import torch
 
+    from core.workspace import stage_paths
     from pipeline import train
 
     torch.set_num_threads(threads)
@@ -151,7 +152,8 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
     params["train"] = {**params["train"], "iterations": warmup + reps, "checkpoint_every": 10**6, "log_every": 1}
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
-        out = train.run(params, models_dir=t / "models", state_dir=t / "state", live_dir=t / "live")
+        inputs = stage_paths("train")  # the workspace's data set, as dvc.yaml gives it to the stage
+        out = train.run(params, inputs["shards"], t / "models", t / "state", t / "live", inputs["ik_grid"])
     times = out.step_times
     sec = (times[-1] - times[warmup - 1]) / reps if warmup else (times[-1] - times[0]) / max(1, len(times) - 1)
     tr = params["train"]

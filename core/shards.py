@@ -14,7 +14,6 @@ import pyarrow.parquet as pq
 
 from core.errors import InputError
 
-SPLITS = ("train", "val")
 METADATA_KEY = b"nico_shards"
 FORMAT_VERSION = 2  # 2: joints_norm by the training split's min/max; cameras in the metadata
 JOINT_NORMALISATION = "train_minmax"

@@ -15,9 +15,8 @@ from core.blocks import COLOURS, class_name
 from core.board import Board
 from core.errors import InputError
 
-ETR_DIR = Path("data/etr")
-LAYOUTS_FILE = ETR_DIR / "layouts.parquet"
-SAMPLES_FILE = ETR_DIR / "samples.parquet"
+LAYOUTS_NAME = "layouts.parquet"  # the file names of the tables in the etr stage's folder
+SAMPLES_NAME = "samples.parquet"
 LAYOUT_COLUMNS = ("layout_id", "block_id", "shape", "color", "x", "y", "z")
 SAMPLE_COLUMNS = ("sample_id", "layout_id", "background_id", "variant", "split", "target_block_id", "sentence")
 SPLITS = ("train", "val")
@@ -48,12 +47,12 @@ def read_table(path: str | Path, columns: Sequence[str] | None = None) -> pd.Dat
     return table.to_pandas()
 
 
-def read_samples(path: str | Path = SAMPLES_FILE) -> pd.DataFrame:
+def read_samples(path: str | Path) -> pd.DataFrame:
     """samples.parquet, checked: its columns, unique ids, known splits, non-empty sentences."""
     return check_samples(read_table(path), path)
 
 
-def check_samples(df: pd.DataFrame, path: str | Path = SAMPLES_FILE) -> pd.DataFrame:
+def check_samples(df: pd.DataFrame, path: str | Path = SAMPLES_NAME) -> pd.DataFrame:
     """The checks of `read_samples` on a table already read."""
     require_columns(df, path, SAMPLE_COLUMNS)
     dup = df["sample_id"][df["sample_id"].duplicated()]
@@ -87,12 +86,12 @@ class LayoutBlock:
 Layouts = dict[int, tuple[LayoutBlock, ...]]
 
 
-def read_layouts(path: str | Path = LAYOUTS_FILE, board: Board | None = None) -> Layouts:
+def read_layouts(path: str | Path, board: Board | None = None) -> Layouts:
     """layouts.parquet as {layout_id: its blocks in block-id order}, checked (`check_layouts`)."""
     return check_layouts(read_table(path), path, board)
 
 
-def check_layouts(df: pd.DataFrame, path: str | Path = LAYOUTS_FILE, board: Board | None = None) -> Layouts:
+def check_layouts(df: pd.DataFrame, path: str | Path = LAYOUTS_NAME, board: Board | None = None) -> Layouts:
     """The blocks of every layout of a layouts table already read, checked: known shapes (ETR's
     `prism` or the paper's `pyramid`) and colours, block ids 0..n-1 per layout (the per-block
     noise is drawn in that order) and, given the board, cells inside its grid."""

@@ -3,6 +3,9 @@ in one line before any work (torch's own errors come later, as tracebacks)."""
 
 from __future__ import annotations
 
+from core.errors import quote
+from core.params import ParamsError
+
 
 def device_problem(name: str) -> str | None:
     """None when `name` ("auto", "cpu", "cuda", "cuda:N", or another torch device) can be used
@@ -25,3 +28,10 @@ def device_problem(name: str) -> str | None:
     if device.type == "cpu":
         return None
     return f"{device.type} devices are not supported here (expected auto, cpu, cuda or cuda:N)"
+
+
+def require_device(name: str, key: str = "evaluate.device") -> None:
+    """A params error naming `key` when the device `name` cannot be used on this machine."""
+    problem = device_problem(name)
+    if problem:
+        raise ParamsError(key, f"{quote(name)}: {problem}; set auto or cpu")

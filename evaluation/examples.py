@@ -14,6 +14,13 @@ from evaluation.inference import Inference
 from evaluation.results import Results
 
 
+def example_rows(count: int, samples: int, rng: np.random.Generator) -> set[int]:
+    """The rows (sorted, at most `count` of `samples`) whose images become example pictures."""
+    if not count:
+        return set()
+    return set(np.sort(rng.choice(samples, min(count, samples), replace=False)).tolist())
+
+
 def example_pictures(
     res: Results,
     inf: Inference,

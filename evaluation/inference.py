@@ -13,7 +13,8 @@ from tqdm import tqdm
 from evaluation.params import EvalParams
 
 
-def pick_device(name: str) -> torch.device:
+def device_named(name: str) -> torch.device:
+    """The device evaluate.device names: `auto` is CUDA when available, else the CPU."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
@@ -35,7 +36,7 @@ def run_inference(
     collate: Any,
     shuffled_sentences: Sequence[str],
     meta_ids: Sequence[str],
-    ep: EvalParams,
+    settings: EvalParams,
     device: torch.device,
     keep_images: Set[int] = frozenset(),
     progress: bool = True,
@@ -47,7 +48,7 @@ def run_inference(
 
     from model.checkpoint import encode
 
-    loader = DataLoader(dataset, batch_size=ep.batch_size, num_workers=ep.workers, collate_fn=collate)
+    loader = DataLoader(dataset, batch_size=settings.batch_size, num_workers=settings.workers, collate_fn=collate)
     ids, dets, gts, joints, shuffled = [], [], [], [], []
     images: dict[int, np.ndarray] = {}
     i0 = 0
@@ -73,7 +74,7 @@ def run_inference(
             for k, d in enumerate(out):
                 s = d["scores"].float().cpu().numpy()
                 order = np.argsort(-s, kind="stable")
-                order = order[s[order] >= ep.score_threshold][: ep.max_detections]
+                order = order[s[order] >= settings.score_threshold][: settings.max_detections]
                 dets.append(
                     {
                         "boxes": d["boxes"].float().cpu().numpy()[order],

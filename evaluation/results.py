@@ -11,7 +11,17 @@ import pandas as pd
 
 from core.board import Board
 from evaluation.inference import Inference
-from model import metrics as M
+from model.metrics import (
+    DetectionResult,
+    cell_grid,
+    evaluate_detections,
+    finite_or_none,
+    location_bias,
+    mse,
+    reach_metrics,
+    reach_samples,
+    visuomotor_metrics,
+)
 
 
 @dataclass
@@ -20,7 +30,7 @@ class Results:
 
     metrics: dict[str, Any]
     tables: dict[str, pd.DataFrame]
-    detection: M.DetectionResult
+    detection: DetectionResult
     class_names: tuple[str, ...]
     joint_names: tuple[str, ...]
     errors_deg: np.ndarray  # [N, 6] absolute joint errors
@@ -52,14 +62,14 @@ def compute_results(
     `fk_board(q_rad [N, 6]) -> [N, 3]` is the robot's forward kinematics in the board frame."""
     n = len(meta)
     gts = ground_truth_cells(inf, meta, cells)
-    det = M.evaluate_detections(inf.detections, gts, len(class_names), iou_threshold)
-    bias = M.location_bias(det.per_cell)
+    det = evaluate_detections(inf.detections, gts, len(class_names), iou_threshold)
+    bias = location_bias(det.per_cell)
 
     true = np.stack(meta["joints_norm"].map(np.asarray)).astype(float)
     n_blocks = meta["block_ids"].map(len).to_numpy()
-    vm = M.visuomotor_metrics(inf.joints, true, lower, upper, joint_names, n_blocks, meta["variant"].to_numpy())
-    constant = M.mse(np.asarray(train_joints_mean, float)[None], true)
-    shuffled = M.mse(inf.joints_shuffled, true)
+    vm = visuomotor_metrics(inf.joints, true, lower, upper, joint_names, n_blocks, meta["variant"].to_numpy())
+    constant = mse(np.asarray(train_joints_mean, float)[None], true)
+    shuffled = mse(inf.joints_shuffled, true)
     sentences = meta["sentence"].tolist()
     identical = float(np.mean([a == b for a, b in zip(sentences, shuffled_sentences)]))
 
@@ -69,10 +79,10 @@ def compute_results(
     centres = [board.cell_centre(c[:, 0], c[:, 1], c[:, 2]) for c in cells]
     tindex = [list(b).index(t) for b, t in zip(meta["block_ids"], meta["target_block_id"])]
     same_class = np.array([sum(c == t for c in cl) for cl, t in zip(meta["classes"], meta["target_class"])])
-    rs = M.reach_samples(grasp, targets_board, centres, tindex, radius)
-    reach = M.reach_metrics(rs, same_class, radius)
+    rs = reach_samples(grasp, targets_board, centres, tindex, radius)
+    reach = reach_metrics(rs, same_class, radius)
     q_true = np.stack(meta["joints"].map(np.asarray)).astype(float)
-    oracle = M.reach_samples(np.asarray(fk_board(q_true)).reshape(-1, 3), targets_board, centres, tindex, radius)
+    oracle = reach_samples(np.asarray(fk_board(q_true)).reshape(-1, 3), targets_board, centres, tindex, radius)
     reach["oracle_mean_distance_m"] = float(oracle.distance_m.mean())
     reach["oracle_success_rate"] = float(oracle.success.mean())
 
@@ -207,7 +217,7 @@ def compute_results(
         "predictions": preds,
     }
     err_deg = np.degrees(np.abs(inf.joints - true) * (upper - lower))
-    dist = M.cell_grid({k: float(v) for k, v in distribution_counts.items()}, board.squares)
+    dist = cell_grid({k: float(v) for k, v in distribution_counts.items()}, board.squares)
     res = Results(
         metrics,
         tables,
@@ -256,7 +266,7 @@ def per_background(
     rows = []
     for bg in sorted(meta["background_id"].unique()):
         idx = np.flatnonzero(meta["background_id"].to_numpy() == bg)
-        det = M.evaluate_detections([inf.detections[i] for i in idx], [gts[i] for i in idx], n_classes, iou_threshold)
+        det = evaluate_detections([inf.detections[i] for i in idx], [gts[i] for i in idx], n_classes, iou_threshold)
         p = preds.iloc[idx]
         rows.append(
             {
@@ -328,4 +338,35 @@ def json_safe(obj: Any) -> Any:
         return [json_safe(v) for v in obj.tolist()]
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
-    return M.finite_or_none(obj)
+    return finite_or_none(obj)
+
+
+def run_context(model: Any, target_mode: str, device: Any, train_samples: int) -> dict[str, Any]:
+    """metrics.json's `context`: the checkpoint, its network and losses, the labels' IK target, the
+    device, the training samples behind the constant control."""
+    config = model.config
+    return {
+        "checkpoint_step": int(model.step),
+        "backbone": config.backbone,
+        "input_size": list(config.input_size),
+        "fusion": config.visuomotor.fusion,
+        "loss_weights": {"reg": config.loss.reg, "cls": config.loss.cls, "vis": config.loss.vis},
+        "ik_target": target_mode,
+        "device": str(device),
+        "train_samples": int(train_samples),
+    }
+
+
+def headline(metrics: Mapping[str, Any]) -> str:
+    """The stage's closing figures in one line (metrics.json's content)."""
+    detection, controls, reach = metrics["detection"], metrics["controls"], metrics["reach"]
+    return (
+        f"mAP@0.5 {_four_digits(detection['map50'])}; MSE {metrics['visuomotor']['mse']:.5f} "
+        f"(constant {controls['constant_mse']:.5f}, shuffled sentence {controls['shuffled_sentence_mse']:.5f}); "
+        f"reach success {reach['success_rate']:.3f}, wrong object {reach['wrong_object_rate']:.3f}, "
+        f"mean distance {reach['mean_distance_m']:.4f} m; Pearson r {_four_digits(metrics['bias']['pearson_r'])}"
+    )
+
+
+def _four_digits(value: float | None) -> str:
+    return "undefined" if value is None else f"{value:.4f}"

@@ -1,174 +1,237 @@
-"""The model's configuration as one dataclass: backbone, input size, anchors, language encoder,
-visuomotor head, loss weights and detection post-processing; round-trips through plain dicts."""
+"""The model's configuration: `ModelConfig`, composed like params.yaml's `train` section (anchors,
+language, visuomotor, loss) plus the board geometry and the detection post-processing. It is
+built from params generically (`from_mapping`) and stored as one flat dict (`to_dict`)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
-from typing import Any, cast
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, ClassVar, TypeVar, cast
 
 from core.blocks import CLASS_NAMES
 from core.crop import BoardRegion
+from core.params import Bool, Choice, Float, Int, ParamsError, Seq, Spec
 
 BACKBONES = (
-    "resnet10",
-    "resnet18",
-    "resnet34",
-    "resnet50",
-    "resnet101",
-    "resnet152",
-    "mobilenet_v2",
-    "mobilenet_v3_large",
-    "mobilenet_v3_small",
-    "densenet121",
+    *(f"resnet{depth}" for depth in (10, 18, 34, 50, 101, 152)),  # resnet10: 1 block per stage
+    *("mobilenet_v2", "mobilenet_v3_large", "mobilenet_v3_small", "densenet121"),
 )
 FUSIONS = ("paper", "pooled", "grounded")
 REACHES = ("regress", "cell")
 DECODES = ("mean", "mode")  # the grounded head at inference (model.grounding)
 NORMS = ("auto", "batch", "frozen", "group")
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
+PartT = TypeVar("PartT", bound="Part")
 
 
-@dataclass
-class ModelConfig:
-    """Everything needed to build the network (and nothing about how it is trained).
+def rule(default: Any, spec: Spec) -> Any:
+    """A field with its default and its value's rule: the core.params Spec of its params key."""
+    return field(default=default, metadata={"rule": spec})
 
-    The defaults describe the paper's network for library use (`ModelConfig(vocab_size=...)`);
-    the pipeline never falls back on them: `config_from_params` takes every value from params.yaml."""
 
-    backbone: str = "resnet152"
-    input_size: tuple[int, int] = (990, 540)  # (width, height): every image is resized to this
-    size_divisible: int = 32  # the batched image is padded to a multiple (torchvision's default)
-    norm: str = "auto"  # auto: frozen batch norm with pretrained weights, trainable without; group: GroupNorm
-    trainable_layers: int = 5  # ResNet stages left trainable (5 = all, as the paper)
-    fpn_channels: int = 256
-    pyramid_levels: int = 5  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only (small blocks need no P6/P7)
-    head_depth: int = 4  # conv layers of the classification and regression heads (RetinaNet: 4)
-    crop: bool = False  # the model sees the board crop of each image (core.crop), not the whole image
-    crop_margin: float = 0.02  # metres around the board's squared area inside the crop
-    class_names: tuple[str, ...] = CLASS_NAMES
-    # Anchors: the original implementation's tuned values (paper.md), strides 8..128 (P3-P7).
-    anchor_sizes: tuple[float, ...] = (30, 53, 90, 100, 150)
-    anchor_ratios: tuple[float, ...] = (0.5, 1.0, 1.5)
-    anchor_scales: tuple[float, ...] = (1.0, 1.26, 1.587)
-    smooth_l1_beta: float = 1.0 / 9.0  # keras-retinanet's sigma 3 (torchvision's smooth_l1: 1.0)
-    # Language encoder (Transformer over token ids; id 0 is padding).
-    vocab_size: int = 2
-    max_tokens: int = 64
-    d_model: int = 128
-    heads: int = 4
-    layers: int = 2
-    ff_dim: int = 256
-    dropout: float = 0.1
-    # Visuomotor head.
-    visual_nodes: int = 4  # values per anchor of the visual-node subnet (like box regression)
-    semantic_nodes: int = 4  # dense units per token of the encoded sentence
-    hidden: tuple[int, ...] = (900, 900)
-    joints: int = 6
-    reach: str = "regress"  # grounded: regress the joints with an MLP, or score the target's grid cell
-    fusion: str = "paper"  # paper: every anchor's nodes; pooled: pyramid pooled; grounded: model.grounding
-    pooled_size: tuple[int, int] = (9, 16)  # (height, width) per level for fusion=pooled
-    teacher_forcing: float = 0.5  # grounded: share of training samples whose joints MLP sees the true target box
-    feature_dim: int = 0  # grounded: attended visual features beside the box geometry (0 = geometry alone)
-    replay: int = 0  # grounded: the MLP also fits boxes of the last N training samples (0 = off)
-    replay_batch: int = 64  # rows drawn from that memory per step
-    camera: bool = False  # the image's camera (intrinsics, board pose) as an input of the joints
-    class_prior: bool = False  # grounded, loss_cls > 0: the attention reads the detector's scores for the named class
-    decode: str = "mean"  # grounded, at inference: mean (attention-weighted box, expected joints) or mode (top ones)
-    image_size: tuple[int, int] = (990, 540)  # (width, height) of the stored images, where K holds
-    squares: int = 8  # board geometry (the crop, the cell head), for the grounded head's camera rays
-    square_size: float = 0.03  # board geometry, for the grounded head's camera rays (metres)
+def constant(default: Any) -> Any:
+    """A field that no params key sets: the builder (`from_mapping`) keeps its default."""
+    return field(default=default, metadata={"constant": True})
+
+
+class Part:
+    """Base of the config's frozen dataclasses: lists become tuples (configs compare alike), each
+    field's `rule` (the Spec pipeline/params/train.py gives its key; a test pins them equal) and the
+    rules across values (`check_values`) are checked: a config built without params is checked too."""
+
+    SECTION: ClassVar[str] = ""  # the part's key in params `train` ("" at the top)
+    FLAT_PREFIX: ClassVar[str] = ""  # its fields' prefix in the flat dict (to_dict)
+
+    def __post_init__(self) -> None:
+        for f in fields(cast(Any, self)):
+            value = getattr(self, f.name)
+            if isinstance(value, list):
+                object.__setattr__(self, f.name, tuple(value))
+        self.validate()
+
+    @classmethod
+    def rules(cls) -> dict[str, Spec]:
+        """Each field's rule, by field name."""
+        return {f.name: f.metadata["rule"] for f in fields(cast(Any, cls)) if "rule" in f.metadata}
+
+    def key(self, name: str) -> str:
+        return f"{self.SECTION}.{name}" if self.SECTION else name  # as params.yaml's `train` spells it
+
+    def fail(self, name: str, why: str) -> ValueError:
+        return ValueError(f"model config: {self.key(name)}={getattr(self, name)!r}: {why}")
+
+    def validate(self) -> None:
+        """Raise ValueError naming the key when a value cannot build a model."""
+        for name, spec in self.rules().items():
+            value = getattr(self, name)
+            try:
+                spec.check(list(value) if isinstance(value, tuple) else value, self.key(name))
+            except ParamsError as e:
+                raise ValueError(f"model config: {e.key}: {e.reason}") from None
+        self.check_values()
+
+    def check_values(self) -> None:
+        """The rules across values (none here)."""
+
+
+@dataclass(frozen=True)
+class AnchorConfig(Part):
+    """params `train.anchors`: one size per pyramid level from P3 (pixels of the model's input),
+    the ratios and scales. Defaults: the original implementation's tuned values (paper.md)."""
+
+    SECTION = "anchors"
+    FLAT_PREFIX = "anchor_"
+    sizes: tuple[float, ...] = rule((30, 53, 90, 100, 150), Seq(Float(lo=0, lo_open=True), min_len=3))
+    ratios: tuple[float, ...] = rule((0.5, 1.0, 1.5), Seq(Float(lo=0, lo_open=True), min_len=1))
+    scales: tuple[float, ...] = rule((1.0, 1.26, 1.587), Seq(Float(lo=0, lo_open=True), min_len=1))
+
+
+@dataclass(frozen=True)
+class LanguageConfig(Part):
+    """params `train.language`: the Transformer encoder over token ids (id 0 is padding)."""
+
+    SECTION = "language"
+    max_tokens: int = rule(64, Int(lo=1))
+    d_model: int = rule(128, Int(lo=1))
+    heads: int = rule(4, Int(lo=1))
+    layers: int = rule(2, Int(lo=1))
+    ff_dim: int = rule(256, Int(lo=1))
+    dropout: float = rule(0.1, Float(lo=0, hi=1, hi_open=True))
+
+    def check_values(self) -> None:
+        if self.d_model % self.heads:
+            raise self.fail("d_model", f"must be divisible by heads={self.heads}")
+
+
+@dataclass(frozen=True)
+class VisuomotorConfig(Part):
+    """params `train.visuomotor`: the joints head (field order: the flat dict's)."""
+
+    SECTION = "visuomotor"
+    visual_nodes: int = rule(4, Int(lo=1))  # values per anchor of the visual-node subnet (like box regression)
+    semantic_nodes: int = rule(4, Int(lo=1))  # dense units per token of the encoded sentence
+    hidden: tuple[int, ...] = rule((900, 900), Seq(Int(lo=1), min_len=1))
+    joints: int = constant(6)  # NICO's arm joints: the head's outputs
+    reach: str = rule("regress", Choice(REACHES))  # grounded: an MLP regresses the joints, or score the cells
+    fusion: str = rule("paper", Choice(FUSIONS))  # paper: every anchor; pooled: pyramid pooled; model.grounding
+    pooled_size: tuple[int, int] = rule((9, 16), Seq(Int(lo=1), length=2))  # (height, width) per level: pooled
+    teacher_forcing: float = rule(0.5, Float(lo=0, hi=1))  # grounded: share of samples fed the true target box
+    feature_dim: int = rule(0, Int(lo=0))  # grounded: attended visual features beside the box geometry
+    replay: int = rule(0, Int(lo=0))  # grounded: the MLP also fits the last N samples' true boxes (0 = off)
+    replay_batch: int = rule(64, Int(lo=1))  # rows drawn from that memory per step
+    camera: bool = rule(False, Bool())  # the image's camera (intrinsics, board pose) as an input of the joints
+    class_prior: bool = rule(False, Bool())  # grounded, loss cls > 0: the attention reads the named class's scores
+    decode: str = rule("mean", Choice(DECODES))  # grounded, at inference: mean (expected) or mode (top ones)
+
+    def check_values(self) -> None:
+        if self.reach == "cell" and self.fusion != "grounded":
+            raise self.fail(
+                "reach", "the cell head scores cells through the grounded head's camera rays: fusion grounded"
+            )
+        if self.reach == "cell" and not self.camera:
+            raise self.fail("reach", "the cell head needs the camera (visuomotor.camera: true)")
+        if self.replay and self.feature_dim:
+            raise self.fail("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
+
+
+@dataclass(frozen=True)
+class BoardConfig(Part):
+    """params `backgrounds.board` (the part the model uses): the crop, the cell head's grid and
+    the grounded head's camera rays (metres)."""
+
+    SECTION = "board"
+    squares: int = 8
+    square_size: float = 0.03
     block_size: float = 0.026
     levels: int = 8
-    # Loss weights: l1 * SL1(boxes) + l2 * FL(classes) + l3 * MSE(joints); 0 turns a task off.
-    loss_reg: float = 1.0
-    loss_cls: float = 1.0
-    loss_vis: float = 1.0
-    loss_ground: float = 0.0  # the grounded head's attention loss (target box); unused by other fusions
-    # Detection post-processing (torchvision's RetinaNet defaults).
+
+
+@dataclass(frozen=True)
+class LossConfig(Part):
+    """params `train.loss`: reg * SL1(boxes) + cls * FL(classes) + vis * MSE(joints) (+ ground: the
+    grounded head's attention loss, unused by other fusions); 0 turns a task off."""
+
+    SECTION = "loss"
+    FLAT_PREFIX = "loss_"
+    reg: float = rule(1.0, Float(lo=0))
+    cls: float = rule(1.0, Float(lo=0))
+    vis: float = rule(1.0, Float(lo=0))
+    ground: float = rule(0.0, Float(lo=0))
+
+
+@dataclass(frozen=True)
+class DetectionConfig(Part):
+    """Detection post-processing (torchvision's RetinaNet defaults; no params keys)."""
+
+    SECTION = "detection"
     score_thresh: float = 0.05
     nms_thresh: float = 0.5
     detections_per_img: int = 300
     topk_candidates: int = 1000
 
-    def __post_init__(self) -> None:
-        # Lists from YAML/JSON become tuples so that configs compare and hash alike.
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, list):
-                setattr(self, f.name, tuple(v))
-        self.validate()
 
-    def validate(self) -> None:
-        """Raise ValueError naming the key when a value cannot build a model."""
+@dataclass(frozen=True)
+class ModelConfig(Part):
+    """Everything needed to build the network (and nothing about how it is trained); the parts
+    mirror params.yaml's `train` subsections, the top-level fields its top-level keys.
 
-        def bad(key: str, why: str) -> ValueError:
-            return ValueError(f"model config: {key}={getattr(self, key)!r}: {why}")
+    The defaults describe the paper's network for library use (`ModelConfig(vocab_size=...)`);
+    the pipeline never falls back on them: `config_from_params` takes every value from params.yaml
+    (the `constant` fields excepted: no params key sets them)."""
 
-        if self.backbone not in BACKBONES:
-            raise bad("backbone", f"expected one of {BACKBONES}")
-        if len(self.input_size) != 2 or min(self.input_size) < 32:
-            raise bad("input_size", "expected [width, height], both >= 32")
-        if self.size_divisible <= 0 or self.size_divisible % 32:
-            raise bad("size_divisible", "must be a positive multiple of 32 (the C5 stride)")
-        if self.norm not in NORMS:
-            raise bad("norm", f"expected one of {NORMS}")
-        if not 0 <= self.trainable_layers <= 5:
-            raise bad("trainable_layers", "expected 0..5")
+    backbone: str = rule("resnet152", Choice(BACKBONES))
+    input_size: tuple[int, int] = rule((990, 540), Seq(Int(lo=32), length=2))  # (width, height) the model sees
+    size_divisible: int = rule(32, Int(lo=32))  # the batched image is padded to a multiple (torchvision's default)
+    norm: str = rule("auto", Choice(NORMS))  # auto: BN, frozen with pretrained weights; group: GroupNorm
+    trainable_layers: int = rule(5, Int(lo=0, hi=5))  # ResNet stages left trainable (5 = all, as the paper)
+    fpn_channels: int = rule(256, Int(lo=8))
+    pyramid_levels: int = rule(5, Int(lo=3, hi=5))  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only
+    head_depth: int = rule(4, Int(lo=1, hi=4))  # conv layers of the classification and regression heads
+    crop: bool = False  # the model sees the board crop of each image (core.crop): params frame: board
+    crop_margin: float = rule(0.02, Float(lo=0))  # metres around the board's squared area inside the crop
+    class_names: tuple[str, ...] = constant(CLASS_NAMES)
+    anchors: AnchorConfig = AnchorConfig()
+    smooth_l1_beta: float = rule(1.0 / 9.0, Float(lo=0, lo_open=True))  # keras-retinanet's sigma 3 (torchvision: 1)
+    vocab_size: int = 2  # the vocabulary's words (from the data)
+    language: LanguageConfig = LanguageConfig()
+    visuomotor: VisuomotorConfig = VisuomotorConfig()
+    image_size: tuple[int, int] = (990, 540)  # (width, height) of the stored images, where K holds
+    board: BoardConfig = BoardConfig()
+    loss: LossConfig = LossConfig()
+    detection: DetectionConfig = constant(DetectionConfig())
+
+    def check_values(self) -> None:
+        if self.size_divisible % 32:
+            raise self.fail("size_divisible", "must be a positive multiple of 32 (the C5 stride)")
         if self.pyramid_levels not in (3, 5):
-            raise bad("pyramid_levels", "expected 3 (P3-P5) or 5 (P3-P7)")
-        if len(self.anchor_sizes) != self.pyramid_levels:
-            raise bad("anchor_sizes", f"expected {self.pyramid_levels} sizes, one per pyramid level from P3")
-        if not 1 <= self.head_depth <= 4:
-            raise bad("head_depth", "expected 1..4 conv layers")
-        if self.reach not in REACHES:
-            raise bad("reach", f"expected one of {REACHES}")
-        if self.reach == "cell" and self.fusion != "grounded":
-            raise bad("reach", "the cell head scores cells through the grounded head's camera rays: fusion grounded")
-        if self.reach == "cell" and not self.camera:
-            raise bad("reach", "the cell head needs the camera (visuomotor.camera: true)")
-        if self.decode not in DECODES:
-            raise bad("decode", f"expected one of {DECODES}")
-        if not self.anchor_ratios or not self.anchor_scales:
-            raise bad("anchor_ratios", "ratios and scales must be non-empty")
+            raise self.fail("pyramid_levels", "expected 3 (P3-P5) or 5 (P3-P7)")
+        if len(self.anchors.sizes) != self.pyramid_levels:
+            why = f"expected {self.pyramid_levels} sizes, one per pyramid level from P3"
+            raise ValueError(f"model config: anchors.sizes={self.anchors.sizes!r}: {why}")
         if len(self.class_names) < 1 or len(set(self.class_names)) != len(self.class_names):
-            raise bad("class_names", "expected distinct names")
-        if self.d_model % self.heads:
-            raise bad("d_model", f"must be divisible by heads={self.heads}")
-        if self.vocab_size < 2 or self.max_tokens < 1:
-            raise bad("vocab_size", "vocabulary needs <pad> and <unk>; max_tokens >= 1")
-        if self.fusion not in FUSIONS:
-            raise bad("fusion", f"expected one of {FUSIONS}")
-        if len(self.pooled_size) != 2 or min(self.pooled_size) < 1:
-            raise bad("pooled_size", "expected [height, width] >= 1")
-        if self.replay < 0 or self.replay_batch < 1 or self.feature_dim < 0:
-            raise bad("replay", "replay >= 0, replay_batch >= 1, feature_dim >= 0")
-        if self.replay and self.feature_dim:
-            raise bad("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
-        if not 0 <= self.teacher_forcing <= 1:
-            raise bad("teacher_forcing", "expected a probability in [0, 1]")
-        if not self.smooth_l1_beta > 0:
-            raise bad("smooth_l1_beta", "must be > 0")
-        for key in ("loss_reg", "loss_cls", "loss_vis", "loss_ground"):
-            if getattr(self, key) < 0 or not math.isfinite(getattr(self, key)):
-                raise bad(key, "loss weights must be finite and >= 0")
+            raise self.fail("class_names", "expected distinct names")
+        if self.vocab_size < 2:
+            raise self.fail("vocab_size", "vocabulary needs <pad> and <unk>")
 
     def board_region(self) -> BoardRegion | None:
         """The region the board crop frames (core.crop), or None when the model sees whole images."""
         if not self.crop:
             return None
-        return BoardRegion(self.squares * self.square_size, self.levels * self.block_size, self.crop_margin)
+        b = self.board
+        return BoardRegion(b.squares * b.square_size, b.levels * b.block_size, self.crop_margin)
 
     @property
     def uses_class_prior(self) -> bool:
         """class_prior where it applies: the grounded head, and a trained classification head to
         read (a loss ablation with cls 0 trains without it)."""
-        return self.class_prior and self.fusion == "grounded" and self.loss_cls > 0
+        return self.visuomotor.class_prior and self.visuomotor.fusion == "grounded" and self.loss.cls > 0
 
     @property
     def num_cells(self) -> int:
         """Grid cells of the board (squares x squares x levels): the cell head's classes."""
-        return self.squares * self.squares * self.levels
+        return self.board.squares * self.board.squares * self.board.levels
 
     @property
     def num_classes(self) -> int:
@@ -176,14 +239,14 @@ class ModelConfig:
 
     @property
     def anchors_per_location(self) -> int:
-        return len(self.anchor_ratios) * len(self.anchor_scales)
+        return len(self.anchors.ratios) * len(self.anchors.scales)
 
     @property
     def padded_size(self) -> tuple[int, int]:
         """(height, width) of the batched image the backbone sees."""
-        w, h = self.input_size
-        d = self.size_divisible
-        return (math.ceil(h / d) * d, math.ceil(w / d) * d)
+        width, height = self.input_size
+        step = self.size_divisible
+        return (math.ceil(height / step) * step, math.ceil(width / step) * step)
 
     def level_shapes(self) -> list[tuple[int, int]]:
         """(height, width) of P3..P7: exact strides 8/16/32 on the padded image, then P6 and P7
@@ -196,17 +259,79 @@ class ModelConfig:
         return shapes
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON/YAML-able dict (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        """The flat dict that checkpoints, config.json and the resume fingerprint store (FLAT_KEYS)."""
+        flat: dict[str, Any] = {}
+        for key, part, name in FLAT_KEYS:
+            value = getattr(getattr(self, part) if part else self, name)
+            flat[key] = list(value) if isinstance(value, tuple) else value
+        return flat
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
+    def from_dict(cls, flat: Mapping[str, Any]) -> ModelConfig:
+        """Inverse of to_dict (a key left out keeps its default); unknown keys are an error (a
+        typo must not pass silently)."""
+        unknown = sorted(set(flat) - {key for key, _, _ in FLAT_KEYS})
         if unknown:
             raise ValueError(f"model config: unknown keys {unknown}")
-        return cls(**d)
+        top: dict[str, Any] = {}
+        parts: dict[str, dict[str, Any]] = {}
+        for key, part, name in FLAT_KEYS:
+            if key in flat:
+                (parts.setdefault(part, {}) if part else top)[name] = flat[key]
+        hints = typing.get_type_hints(cls)
+        return cls(**top, **{name: hints[name](**values) for name, values in parts.items()})
+
+
+def _is_part(kind: Any) -> bool:
+    return isinstance(kind, type) and is_dataclass(kind) and issubclass(kind, Part)
+
+
+def _flat_keys() -> tuple[tuple[str, str | None, str], ...]:
+    """(flat key, part or None, field) in the flat dict's order: a part's fields stand in line where
+    the part stands, prefixed by its FLAT_PREFIX (anchors.sizes -> anchor_sizes, loss.reg -> loss_reg)."""
+    hints = typing.get_type_hints(ModelConfig)
+    keys: list[tuple[str, str | None, str]] = []
+    for f in fields(ModelConfig):
+        kind = hints[f.name]
+        if _is_part(kind):
+            keys += [(kind.FLAT_PREFIX + sub.name, f.name, sub.name) for sub in fields(kind)]
+        else:
+            keys.append((f.name, None, f.name))
+    return tuple(keys)
+
+
+FLAT_KEYS = _flat_keys()
+
+
+def _convert(kind: Any, value: Any, key: str) -> Any:
+    """`value` as a field of type `kind` holds it: a mapping as the part it describes, a list as
+    a tuple (item by item), an int as a float where the field is a float."""
+    if _is_part(kind):
+        return value if isinstance(value, kind) else from_mapping(kind, value, f"{key}.")
+    if typing.get_origin(kind) is tuple and isinstance(value, (list, tuple)):
+        args = typing.get_args(kind)
+        items = [args[0]] * len(value) if args[-1:] == (Ellipsis,) else list(args)
+        if len(items) != len(value):
+            return tuple(value)  # the length rule reports it
+        return tuple(_convert(item, v, key) for item, v in zip(items, value))
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def from_mapping(cls: type[PartT], data: Mapping[str, Any], where: str = "") -> PartT:
+    """The config dataclass `cls` from `data`, field by field (`_convert`; a part from its
+    sub-mapping). Keys that are no field (training-only keys) are ignored; a field missing from
+    `data` is a KeyError naming its dotted key (`constant` fields keep their default)."""
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for f in fields(cast(Any, cls)):
+        if f.metadata.get("constant"):
+            continue
+        if f.name not in data:
+            raise KeyError(f"{where}{f.name}")
+        values[f.name] = _convert(hints[f.name], data[f.name], f"{where}{f.name}")
+    return cls(**values)
 
 
 def config_from_params(
@@ -215,61 +340,25 @@ def config_from_params(
     """The model config from params.yaml's `train` section (keys documented there; every one is
     required: params.yaml, not this class's defaults, is the pipeline's one source), the stored
     image size and the board geometry (`backgrounds.board`)."""
-    lang, vm, anchors, loss = train["language"], train["visuomotor"], train["anchors"], train["loss"]
     input_size = cast("tuple[int, int]", tuple(int(v) for v in train["input_size"]))
     crop = train["frame"] == "board"
     if crop:
         # the model's images are crops at input_size: the camera it takes is the crop's
         image_size = input_size
-    sizes = tuple(float(v) for v in anchors["sizes"])
-    if anchors["scale_with_input"]:
+    sizes = tuple(float(v) for v in train["anchors"]["sizes"])
+    if train["anchors"]["scale_with_input"]:
         # the tuned sizes are pixels of a 990-wide image: keep them the same fraction of the image
         sizes = tuple(round(v * input_size[0] / ANCHOR_REFERENCE_WIDTH, 3) for v in sizes)
-    return ModelConfig(
-        backbone=train["backbone"],
-        input_size=input_size,
-        size_divisible=int(train["size_divisible"]),
-        norm=train["norm"],
-        trainable_layers=int(train["trainable_layers"]),
-        fpn_channels=int(train["fpn_channels"]),
-        pyramid_levels=int(train["pyramid_levels"]),
-        head_depth=int(train["head_depth"]),
-        crop=crop,
-        crop_margin=float(train["crop_margin"]),
-        smooth_l1_beta=float(train["smooth_l1_beta"]),
-        anchor_sizes=sizes,
-        anchor_ratios=tuple(anchors["ratios"]),
-        anchor_scales=tuple(anchors["scales"]),
-        vocab_size=vocab_size,
-        max_tokens=int(lang["max_tokens"]),
-        d_model=int(lang["d_model"]),
-        heads=int(lang["heads"]),
-        layers=int(lang["layers"]),
-        ff_dim=int(lang["ff_dim"]),
-        dropout=float(lang["dropout"]),
-        visual_nodes=int(vm["visual_nodes"]),
-        semantic_nodes=int(vm["semantic_nodes"]),
-        hidden=tuple(vm["hidden"]),
-        fusion=vm["fusion"],
-        reach=vm["reach"],
-        pooled_size=tuple(vm["pooled_size"]),
-        camera=bool(vm["camera"]),
-        teacher_forcing=float(vm["teacher_forcing"]),
-        feature_dim=int(vm["feature_dim"]),
-        replay=int(vm["replay"]),
-        replay_batch=int(vm["replay_batch"]),
-        class_prior=bool(vm["class_prior"]),
-        decode=str(vm["decode"]),
-        image_size=(int(image_size[0]), int(image_size[1])),
-        squares=int(board["squares"]),
-        square_size=float(board["square_size"]),
-        block_size=float(board["block_size"]),
-        levels=int(board["levels"]),
-        loss_reg=float(loss["reg"]),
-        loss_cls=float(loss["cls"]),
-        loss_vis=float(loss["vis"]),
-        loss_ground=float(loss["ground"]),
-    )
+    source = {
+        **train,
+        "input_size": input_size,
+        "crop": crop,
+        "anchors": {**train["anchors"], "sizes": sizes},
+        "vocab_size": vocab_size,
+        "image_size": (int(image_size[0]), int(image_size[1])),
+        "board": board,
+    }
+    return from_mapping(ModelConfig, source)
 
 
-__all__ = ["ModelConfig", "config_from_params", "BACKBONES", "FUSIONS", "REACHES"]
+__all__ = ["ModelConfig", "config_from_params", "from_mapping", "FLAT_KEYS", "BACKBONES", "FUSIONS", "REACHES"]

@@ -5,234 +5,21 @@ the visuomotor head, in one forward pass."""
 from __future__ import annotations
 
 import os
-import pickle
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
-import torchvision
 from torch import Tensor, nn
-from torchvision.models.detection._utils import _box_loss
 from torchvision.models.detection.anchor_utils import AnchorGenerator
-from torchvision.models.detection.backbone_utils import BackboneWithFPN
-from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead, RetinaNetRegressionHead
+from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead
 from torchvision.ops import boxes as box_ops
-from torchvision.ops.feature_pyramid_network import ExtraFPNBlock, LastLevelP6P7
-from torchvision.ops.misc import FrozenBatchNorm2d
 
-from core.errors import InputError
 from model.config import ModelConfig
+from model.detector import build_anchor_generator, build_backbone, build_head, head_norm_layer
 from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
 from model.visuomotor import VisuomotorHead
-
-RESNETS = ("resnet10", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
-# resnet10: torchvision's ResNet with one BasicBlock per stage (no torchvision weights: from scratch)
-RESNET_LAYERS = {"resnet10": [1, 1, 1, 1]}
-
-
-def resnet(name: str, **kwargs: Any) -> nn.Module:
-    """A torchvision ResNet by name, random weights (resnet10 from torchvision's ResNet class)."""
-    if name in RESNET_LAYERS:
-        from torchvision.models.resnet import BasicBlock, ResNet
-
-        return ResNet(BasicBlock, RESNET_LAYERS[name], **kwargs)
-    return getattr(torchvision.models, name)(weights=None, **kwargs)
-
-
-# ---------------------------------------------------------------------------------------------
-# Backbones
-
-
-def freeze_batchnorm(module: nn.Module) -> nn.Module:
-    """Replace every BatchNorm2d by torchvision's FrozenBatchNorm2d with the same statistics
-    (what torchvision's detectors do with pretrained weights at batch size 1)."""
-    for name, child in module.named_children():
-        if isinstance(child, nn.BatchNorm2d):
-            frozen = FrozenBatchNorm2d(child.num_features, eps=child.eps)
-            with torch.no_grad():
-                frozen.weight.copy_(child.weight)
-                frozen.bias.copy_(child.bias)
-                frozen.running_mean.copy_(child.running_mean)
-                frozen.running_var.copy_(child.running_var)
-            setattr(module, name, frozen)
-        else:
-            freeze_batchnorm(child)
-    return module
-
-
-def load_pretrained(net: nn.Module, path: str | os.PathLike) -> None:
-    """Load a torchvision classification state dict (e.g. ImageNet weights) into `net`."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
-        raise InputError(path, "state dict", f"cannot read: {e}") from e
-    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict):
-        raise InputError(path, "state dict", f"expected a dict of tensors, got {type(state).__name__}")
-    try:
-        net.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise InputError(path, "state dict", f"does not fit {type(net).__name__}: {e}") from e
-
-
-def _last_block_per_stride(features: nn.Sequential, strides: Sequence[int]) -> dict[str, tuple[str, int]]:
-    """For a sequential feature extractor: the last child at each stride and its channels,
-    found by one small dry run (names -> (returned name, channels))."""
-    size = 256
-    x = torch.zeros(1, 3, size, size)
-    found: dict[int, tuple[str, int]] = {}
-    was_training = features.training
-    features.eval()
-    with torch.no_grad():
-        for name, child in features.named_children():
-            x = child(x)
-            stride = size // x.shape[-1]
-            if stride in strides:
-                found[stride] = (name, x.shape[1])
-    features.train(was_training)
-    missing = [s for s in strides if s not in found]
-    if missing:
-        raise ValueError(f"{type(features).__name__}: no layer at strides {missing}")
-    return {found[s][0]: (str(i), found[s][1]) for i, s in enumerate(strides)}
-
-
-class NoExtraLevels(ExtraFPNBlock):
-    """No levels above P5: the pyramid is P3-P5 (blocks are far smaller than P6/P7's anchors)."""
-
-    def forward(self, results, x, names):
-        return results, names
-
-
-def extra_levels(levels: int, in_channels: int, out_channels: int) -> ExtraFPNBlock:
-    """P6 and P7 from C5 (RetinaNet) for 5 levels, none for 3."""
-    return LastLevelP6P7(in_channels, out_channels) if levels == 5 else NoExtraLevels()
-
-
-GROUPS = 32  # GroupNorm groups (Wu & He 2018's default)
-
-
-def group_norm(channels: int) -> nn.GroupNorm:
-    """GroupNorm with 32 groups (fewer where the channels do not divide): batch-size independent."""
-    groups = GROUPS
-    while channels % groups:
-        groups //= 2
-    return nn.GroupNorm(groups, channels)
-
-
-def head_norm_layer(norm: str) -> Callable[[int], nn.Module] | None:
-    """The norm layer of the detection heads: GroupNorm for norm='group', none otherwise (torchvision's
-    RetinaNet v1 heads)."""
-    return group_norm if norm == "group" else None
-
-
-def build_backbone(
-    name: str,
-    norm: str = "auto",
-    trainable_layers: int = 5,
-    pretrained: str | os.PathLike | None = None,
-    out_channels: int = 256,
-    levels: int = 5,
-) -> BackboneWithFPN:
-    """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
-    RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
-    (random init). `levels` 3 gives P3-P5 only. norm 'auto': frozen BN with pretrained weights, trainable BN without;
-    'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch)."""
-    if norm == "auto":
-        norm = "frozen" if pretrained else "batch"
-    if norm == "group" and name not in RESNETS:
-        raise ValueError(f"norm 'group' is available for ResNet backbones, not {name!r}")
-    if name in RESNETS:
-        kwargs = {"norm_layer": group_norm} if norm == "group" else {}
-        net = resnet(name, **kwargs)
-        if pretrained:
-            load_pretrained(net, pretrained)
-        if norm == "frozen":
-            freeze_batchnorm(net)
-        # torchvision's _resnet_fpn_extractor, with the FPN width as a parameter: freeze the
-        # stages that do not train, return C3-C5.
-        train = ["layer4", "layer3", "layer2", "layer1", "conv1"][:trainable_layers]
-        if trainable_layers == 5:
-            train.append("bn1")
-        for pname, p in net.named_parameters():
-            if not any(pname.startswith(layer) for layer in train):
-                p.requires_grad_(False)
-        c3 = 128 * cast(Any, net).layer2[-1].expansion  # layer2 (C3) of every torchvision ResNet
-        channels = [c3, 2 * c3, 4 * c3]
-        return BackboneWithFPN(
-            net,
-            {"layer2": "0", "layer3": "1", "layer4": "2"},
-            channels,
-            out_channels,
-            extra_blocks=extra_levels(levels, channels[-1], out_channels),
-            norm_layer=group_norm if norm == "group" else None,
-        )
-    if name.startswith("mobilenet") or name == "densenet121":
-        if trainable_layers != 5:
-            raise ValueError(f"trainable_layers={trainable_layers}: only ResNet backbones can freeze stages")
-        net = getattr(torchvision.models, name)(weights=None)
-        if pretrained:
-            load_pretrained(net, pretrained)
-        if norm == "frozen":
-            freeze_batchnorm(net)
-        features = net.features
-        returned = _last_block_per_stride(features, (8, 16, 32))
-        return_layers = {k: v[0] for k, v in returned.items()}
-        channels = [v[1] for v in returned.values()]
-        return BackboneWithFPN(
-            features,
-            return_layers,
-            channels,
-            out_channels,
-            extra_blocks=extra_levels(levels, channels[-1], out_channels),
-        )
-    raise ValueError(f"unknown backbone {name!r}")
-
-
-def build_anchor_generator(sizes: Sequence[float], ratios: Sequence[float], scales: Sequence[float]) -> AnchorGenerator:
-    """torchvision's generator with len(ratios) x len(scales) anchors per location, one size per
-    pyramid level from P3."""
-    return AnchorGenerator(
-        sizes=tuple(tuple(float(s) * float(k) for k in scales) for s in sizes),
-        aspect_ratios=(tuple(float(r) for r in ratios),) * len(sizes),
-    )
-
-
-class SmoothL1RegressionHead(RetinaNetRegressionHead):
-    """torchvision's regression head with smooth L1 of a chosen beta (keras-retinanet: sigma 3,
-    i.e. beta 1/9; torchvision's smooth_l1 fixes beta at 1)."""
-
-    def __init__(self, in_channels: int, num_anchors: int, beta: float = 1.0 / 9.0, norm_layer: Any = None):
-        super().__init__(in_channels, num_anchors, norm_layer=norm_layer)
-        self._loss_type = "smooth_l1"
-        self.beta = float(beta)
-
-    def compute_loss(self, targets, head_outputs, anchors, matched_idxs):
-        losses = []
-        for t, reg, a, m in zip(targets, head_outputs["bbox_regression"], anchors, matched_idxs):
-            fg = torch.where(m >= 0)[0]
-            loss = _box_loss("smooth_l1", self.box_coder, a[fg], t["boxes"][m[fg]], reg[fg], {"beta": self.beta})
-            losses.append(loss / max(1, fg.numel()))
-        return sum(losses) / max(1, len(targets))
-
-
-def build_head(config: ModelConfig) -> RetinaNetHead:
-    """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1."""
-    norm_layer = head_norm_layer(config.norm)
-    head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer)
-    head.regression_head = SmoothL1RegressionHead(
-        config.fpn_channels, config.anchors_per_location, config.smooth_l1_beta, norm_layer
-    )
-    if config.head_depth < 4:  # torchvision builds 4 conv layers; keep the first head_depth
-        for sub in (head.classification_head, head.regression_head):
-            sub.conv = nn.Sequential(*list(sub.conv)[: config.head_depth])
-    return head
-
-
-# ---------------------------------------------------------------------------------------------
-# The model
 
 
 @dataclass(frozen=True)
@@ -470,50 +257,51 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
     backbone = build_backbone(
         config.backbone, config.norm, config.trainable_layers, pretrained, config.fpn_channels, config.pyramid_levels
     )
-    anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
+    anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     a = config.anchors_per_location
     head = build_head(config)
+    lang, vm, board = config.language, config.visuomotor, config.board
     language = LanguageEncoder(
-        config.vocab_size, config.max_tokens, config.d_model, config.heads, config.layers, config.ff_dim, config.dropout
+        config.vocab_size, lang.max_tokens, lang.d_model, lang.heads, lang.layers, lang.ff_dim, lang.dropout
     )
     visuomotor: nn.Module
-    if config.fusion == "grounded":
+    if vm.fusion == "grounded":
         visuomotor = GroundedReachHead(
             config.fpn_channels,
             a,
-            config.d_model,
+            lang.d_model,
             config.input_size,
             config.image_size,
-            hidden=config.hidden,
-            joints=config.joints,
-            camera=config.camera,
-            reach=config.reach,
-            squares=config.squares,
-            square_size=config.square_size,
-            block_size=config.block_size,
-            levels=config.levels,
-            teacher_forcing=config.teacher_forcing,
-            feature_dim=config.feature_dim,
-            replay=config.replay,
-            replay_batch=config.replay_batch,
+            hidden=vm.hidden,
+            joints=vm.joints,
+            camera=vm.camera,
+            reach=vm.reach,
+            squares=board.squares,
+            square_size=board.square_size,
+            block_size=board.block_size,
+            levels=board.levels,
+            teacher_forcing=vm.teacher_forcing,
+            feature_dim=vm.feature_dim,
+            replay=vm.replay,
+            replay_batch=vm.replay_batch,
             norm_layer=head_norm_layer(config.norm),
             num_classes=config.num_classes if config.uses_class_prior else 0,
-            decode=config.decode,
+            decode=vm.decode,
         )
     else:
         visuomotor = VisuomotorHead(
             config.level_shapes(),
             config.fpn_channels,
             a,
-            config.d_model,
-            config.max_tokens,
-            config.visual_nodes,
-            config.semantic_nodes,
-            config.hidden,
-            config.joints,
-            config.fusion,
-            config.pooled_size,
-            camera=config.camera,
+            lang.d_model,
+            lang.max_tokens,
+            vm.visual_nodes,
+            vm.semantic_nodes,
+            vm.hidden,
+            vm.joints,
+            vm.fusion,
+            vm.pooled_size,
+            camera=vm.camera,
             norm_layer=head_norm_layer(config.norm),
         )
     return VisuomotorRetinaNet(
@@ -526,16 +314,16 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
         input_size=config.input_size,
         size_divisible=config.size_divisible,
         loss_weights=LossWeights(
-            config.loss_reg,
-            config.loss_cls,
-            config.loss_vis,
-            config.loss_ground if config.fusion == "grounded" else 0.0,
+            config.loss.reg,
+            config.loss.cls,
+            config.loss.vis,
+            config.loss.ground if vm.fusion == "grounded" else 0.0,
         ),
         class_names=config.class_names,
-        score_thresh=config.score_thresh,
-        nms_thresh=config.nms_thresh,
-        detections_per_img=config.detections_per_img,
-        topk_candidates=config.topk_candidates,
+        score_thresh=config.detection.score_thresh,
+        nms_thresh=config.detection.nms_thresh,
+        detections_per_img=config.detection.detections_per_img,
+        topk_candidates=config.detection.topk_candidates,
     )
 
 
@@ -544,7 +332,7 @@ def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
     backbone = build_backbone(
         config.backbone, config.norm, config.trainable_layers, None, config.fpn_channels, config.pyramid_levels
     )
-    anchors = build_anchor_generator(config.anchor_sizes, config.anchor_ratios, config.anchor_scales)
+    anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     head = build_head(config)
     w, h = config.input_size
     return RetinaNet(

@@ -202,7 +202,7 @@ def predict(
 ) -> Prediction:
     """Joints and detections for one RGB image (any size; resized to the model's input) and one
     sentence; boxes come back in the pixels of `image_rgb`. `calibration` + `grasp_point` (joint
-    angles in rad -> the grasp site in the board frame, e.g. `datagen.robot.Robot(board).fk_board`)
+    angles in rad -> the grasp site in the board frame, e.g. `datagen.ik.Robot(board).fk_board`)
     place the predicted grasp point in the image (see the module doc)."""
     from model.checkpoint import encode
     from model.vocab import Tokenizer
@@ -211,8 +211,8 @@ def predict(
     n = len(Tokenizer.split(text))
     if n == 0:
         raise ValueError("empty sentence")
-    if n > model.config.max_tokens:
-        raise ValueError(f"the sentence has {n} words; the model takes at most {model.config.max_tokens}")
+    if n > model.config.language.max_tokens:
+        raise ValueError(f"the sentence has {n} words; the model takes at most {model.config.language.max_tokens}")
     from model.data import camera_vector, image_tensor_of
 
     W, H = model.config.input_size
@@ -233,7 +233,7 @@ def predict(
     else:
         x = to_input(image_rgb, (W, H)).to(device)
         crop = Crop(0.0, 0.0, W / image_rgb.shape[1], H / image_rgb.shape[0], (W, H))
-        if getattr(model.config, "camera", False):
+        if model.config.visuomotor.camera:
             if calibration is None:
                 raise ValueError("this model takes the camera of the image: pass its calibration (--calibration)")
             cam = camera_vector(scaled_camera(calibration, model.config.image_size))

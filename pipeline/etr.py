@@ -1,11 +1,13 @@
 """Stage `etr`: read an ETR treebank (or generate one) and write the layout, scene, command and
-sample tables to data/etr/.
+sample tables to its output folder.
 
-    python -m pipeline.etr
+    python -m pipeline.etr --out ETR
 """
 
 from __future__ import annotations
 
+import argparse
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,20 +17,20 @@ from core.cli import stage_main
 from core.errors import InputError
 from core.files import write_parquet, write_text
 from core.log import Stopwatch, get_logger
+from datagen.etr.discards import discard_summary
 from datagen.etr.generator import GeneratorParams, generate, write_treebank
 from datagen.etr.samples import build_samples
 from datagen.etr.tables import treebank_tables
-from datagen.etr.treebank import discard_summary, read_treebank
+from datagen.etr.treebank import read_treebank
 from pipeline.params import backgrounds as backgrounds_params
 from pipeline.params import etr as etr_params
 from pipeline.params import load_params
 
-OUT = Path("data/etr")
 log = get_logger("etr")
 
 
-def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
-    """Produce every data/etr/ table from params; returns them."""
+def run(params: dict[str, Any], out: Path) -> dict[str, pd.DataFrame]:
+    """Produce every table of the etr folder `out` from params; returns them."""
     etr = params["etr"]
     source = etr["source"]
     if source == "synthetic":
@@ -67,11 +69,14 @@ def run(params: dict[str, Any], out: Path = OUT) -> dict[str, pd.DataFrame]:
     return tables
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="the etr folder")
+    out = ap.parse_args(argv).out
     clock = Stopwatch()
     params = load_params(etr_params.SECTION, backgrounds_params.SECTION)
-    tables = run(params)
-    d = tables["discarded"]
+    tables = run(params, out)
+    discarded = tables["discarded"]
     log.info(
         "read %s: kept %d layouts (%d start a scene), %d scenes, %d commands; discarded %d layouts, "
         "%d scenes, %d commands (reasons in %s)",
@@ -80,17 +85,17 @@ def main() -> None:
         tables["scenes"].before_layout_id.nunique(),
         len(tables["scenes"]),
         len(tables["commands"]),
-        (d.kind == "layout").sum(),
-        (d.kind == "scene").sum(),
-        (d.kind == "command").sum(),
-        OUT / "discarded.csv",
+        (discarded.kind == "layout").sum(),
+        (discarded.kind == "scene").sum(),
+        (discarded.kind == "command").sum(),
+        out / "discarded.csv",
     )
     s = tables["samples"]
     log.info(
         "wrote %d samples (%s) to %s in %.1f s",
         len(s),
         ", ".join(f"{k} {v}" for k, v in s.split.value_counts().sort_index().items()),
-        OUT / "samples.parquet",
+        out / "samples.parquet",
         clock.seconds,
     )
 

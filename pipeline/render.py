@@ -1,9 +1,9 @@
-"""Stage `render`: every sample of data/etr/samples.parquet drawn onto its background's
-undistorted photo -> data/renders/<background_id>.parquet (one row per sample, sample order).
+"""Stage `render`: every sample of the etr folder's samples.parquet drawn onto its background's
+undistorted photo -> RENDERS/<background_id>.parquet (one row per sample, sample order).
 
-    python -m pipeline.render                      # all backgrounds of params backgrounds.ids
-    python -m pipeline.render --background bg03    # one (the DVC foreach runs one per id)
-    python -m pipeline.render --sheet              # reports/renders.png from existing renders
+    python -m pipeline.render --etr ETR --calibration CALIBRATION --out RENDERS   # every background
+    python -m pipeline.render ... --background bg03    # one (the DVC foreach runs one per id)
+    python -m pipeline.render ... --sheet PNG          # only the contact sheet, from the calibration
 
 Columns: sample_id, image (JPEG bytes, 990 x 540), boxes (per block, in block order:
 [x1, y1, x2, y2] pixel edges of its visible part, or null when no pixel of it is visible),
@@ -16,79 +16,30 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
-
-import cv2
-import pandas as pd
 
 from core.cli import stage_main
 from core.errors import InputError
 from core.files import remove_stale_temps
 from core.log import Stopwatch, get_logger
-from core.renders import write_renders
-from core.tables import LAYOUTS_FILE, SAMPLES_FILE, read_samples, read_table
+from core.tables import LAYOUTS_NAME, SAMPLES_NAME, read_samples, read_table
 from datagen import render as ar_render
+from datagen.render.backgrounds import render_background, write_sheet
 from pipeline.params import backgrounds as backgrounds_params
 from pipeline.params import load_params
 from pipeline.params import render as render_params
 
-SAMPLES = SAMPLES_FILE
-LAYOUTS = LAYOUTS_FILE
-CALIBRATION = Path("data/calibration")
-OUT_DIR = Path("data/renders")
-SHEET = Path("reports/renders.png")
 log = get_logger("render")
-
-
-def read_photo(path: Path) -> Any:
-    photo = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if photo is None:
-        raise InputError(path, "file", "missing or not an image (the undistorted photo of calibrate)")
-    return photo
-
-
-def render_background(
-    bg: str,
-    specs: Sequence[ar_render.SampleSpec],
-    cfg: ar_render.RenderConfig,
-    seed: int,
-    calibration_dir: Path = CALIBRATION,
-    out_dir: Path = OUT_DIR,
-) -> int:
-    """Render one background's samples into out_dir/<bg>.parquet; returns the row count."""
-    photo = read_photo(calibration_dir / f"{bg}.png")
-    calib = ar_render.read_calibration(calibration_dir / f"{bg}.json", photo.shape)
-    rows = ar_render.render_samples(cfg, seed, photo, calib, specs, progress=f"render {bg}")
-    return write_renders(out_dir / f"{bg}.parquet", rows)
-
-
-def write_sheet(
-    samples: pd.DataFrame, blocks: dict, cfg: ar_render.RenderConfig, seed: int, backgrounds: Sequence[str]
-) -> None:
-    """reports/renders.png: clean + noisy samples of a few backgrounds, rendered exactly as the
-    stage renders them (rows depend only on seed, sample id and inputs)."""
-    have = [b for b in backgrounds if (CALIBRATION / f"{b}.json").exists()]
-    skipped = sorted(set(backgrounds) - set(have))
-    if skipped:
-        log.info(f"sheet: skipped {skipped} (no calibration yet)")
-    tiles = []
-    for bg, ids in ar_render.pick_sheet_samples(samples, have, {k: len(v) for k, v in blocks.items()}):
-        photo = read_photo(CALIBRATION / f"{bg}.png")
-        calib = ar_render.read_calibration(CALIBRATION / f"{bg}.json", photo.shape)
-        specs = ar_render.sample_specs(samples.set_index("sample_id").loc[ids].reset_index(), blocks, str(SAMPLES))
-        tiles.append(list(ar_render.render_samples(cfg, seed, photo, calib, specs, workers=1)))
-    ar_render.write_contact_sheet(tiles, SHEET)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--etr", type=Path, required=True, help="the etr folder (samples, layouts)")
+    ap.add_argument("--calibration", type=Path, required=True, help="the calibration folder")
+    ap.add_argument("--out", type=Path, required=True, help="the renders folder")
     ap.add_argument("--background", action="append", help="background id (repeatable); default all")
-    ap.add_argument(
-        "--sheet",
-        action="store_true",
-        help="only write reports/renders.png (clean and noisy samples of the backgrounds)",
-    )
+    ap.add_argument("--sheet", type=Path, help="only write this contact sheet (clean and noisy samples)")
     args = ap.parse_args(argv)
+    samples_path, layouts_path, out = args.etr / SAMPLES_NAME, args.etr / LAYOUTS_NAME, args.out
     clock = Stopwatch()
     params = load_params(backgrounds_params.SECTION, render_params.SECTION)
     cfg = ar_render.RenderConfig.from_params(params)
@@ -99,34 +50,34 @@ def main(argv: Sequence[str] | None = None) -> None:
     if unknown:
         raise InputError("params.yaml", "backgrounds.ids", f"{unknown} are not listed")
 
-    samples = read_samples(SAMPLES)
-    layouts = read_table(LAYOUTS)
+    samples = read_samples(samples_path)
+    layouts = read_table(layouts_path)
     log.info(
-        f"read {SAMPLES} ({len(samples)} samples), {LAYOUTS} "
+        f"read {samples_path} ({len(samples)} samples), {layouts_path} "
         f"({layouts['layout_id'].nunique()} layouts, {len(layouts)} blocks)"
     )
-    blocks = ar_render.layout_blocks(layouts, cfg.board, str(LAYOUTS))
+    blocks = ar_render.layout_blocks(layouts, cfg.board, str(layouts_path))
     stray = sorted(set(samples["background_id"]) - set(ids))
     if stray:
-        raise InputError(SAMPLES, "background_id", f"{stray} are not in params backgrounds.ids")
+        raise InputError(samples_path, "background_id", f"{stray} are not in params backgrounds.ids")
     if args.sheet:
-        write_sheet(samples, blocks, cfg, seed, wanted)
-        log.info(f"wrote {SHEET} in {clock.seconds:.1f} s")
+        write_sheet(args.sheet, samples, str(samples_path), blocks, cfg, seed, wanted, args.calibration)
+        log.info(f"wrote {args.sheet} in {clock.seconds:.1f} s")
         return
     # a run killed mid-write (older versions wrote the temporary file beside the output)
-    for stale in remove_stale_temps(OUT_DIR, [f"{bg}.parquet" for bg in wanted], legacy=True):
+    for stale in remove_stale_temps(out, [f"{bg}.parquet" for bg in wanted], legacy=True):
         log.info(f"removed {stale}, left by an interrupted run")
     n_workers = ar_render.resolve_workers(cfg.workers, len(samples))
     for bg in wanted:
         sel = samples[samples["background_id"] == bg]
-        specs = ar_render.sample_specs(sel, blocks, str(SAMPLES))
+        specs = ar_render.sample_specs(sel, blocks, str(samples_path))
         t = Stopwatch()
-        n = render_background(bg, specs, cfg, seed)
+        n = render_background(bg, specs, cfg, seed, args.calibration, out)
         if n == 0:
-            log.info(f"{bg}: no samples (subset); wrote an empty {OUT_DIR / bg}.parquet")
+            log.info(f"{bg}: no samples (subset); wrote an empty {out / bg}.parquet")
         else:
             log.info(
-                f"{bg}: wrote {n} samples to {OUT_DIR / bg}.parquet in {t.seconds:.1f} s "
+                f"{bg}: wrote {n} samples to {out / bg}.parquet in {t.seconds:.1f} s "
                 f"({1000 * t.seconds / n:.1f} ms/sample, {min(n_workers, n)} workers)"
             )
     log.info(

@@ -1,33 +1,33 @@
 """Stage `train`: the shared visuomotor model on the train shards, with the paper's schedule.
 
-    python -m pipeline.train                          # one process: CUDA if present, else CPU
-    torchrun --nproc_per_node N -m pipeline.train     # DDP (NCCL on GPUs, gloo on CPUs)
+    python -m pipeline.train --shards SHARDS --ik-grid GRID --models MODELS --state STATE --live LIVE
+    torchrun --nproc_per_node N -m pipeline.train ...   # DDP (NCCL on GPUs, gloo on CPUs)
 
-Reads data/shards/ (train split) and params.yaml (`seed`, `train`); writes models/ (model.pt:
-weights + config + vocabulary + class order, loadable by model.checkpoint.load; vocab.json;
-config.json), dvclive metrics and plots under metrics/train/, and the resume state
-data/train/state.pt (a persistent output, git-ignored and not cached: a rerun after an
-interruption continues from it; one for another configuration is replaced).
+One process uses CUDA if present, else the CPU. Reads SHARDS (train split), the IK table GRID
+(the cell head's outputs) and params.yaml (`seed`, `train`); writes MODELS (model.pt: weights +
+config + vocabulary + class order, loadable by model.checkpoint.load; vocab.json; config.json),
+dvclive metrics and plots under LIVE, and the resume state STATE/state.pt (a persistent output,
+git-ignored and not cached: a rerun after an interruption continues from it; one for another
+configuration is replaced).
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from core import joints
 from core.cli import stage_main
 from core.crop import BoardRegion
 from core.errors import InputError
 from core.files import publish_dir
 from core.log import get_logger
-from datagen.shards.inputs import load_grid_labels
+from datagen.shards.inputs import cell_joints
 from model.config import config_from_params
 from model.training.distributed import init_distributed
 from model.training.loop import STAGE, Outcome, build_tokenizer, train
@@ -38,84 +38,78 @@ from pipeline.params import train as train_params
 
 
 def run(
-    params: Mapping[str, Any],
-    shard_dir: Path = Path("data/shards"),
-    models_dir: Path = Path("models"),
-    state_dir: Path = Path("data/train"),
-    live_dir: Path = Path("metrics/train"),
-    ik_grid: Path = Path("data/ik/grid.parquet"),
+    params: Mapping[str, Any], shard_dir: Path, models_dir: Path, state_dir: Path, live_dir: Path, ik_grid: Path
 ) -> Outcome:
     """The stage: vocabulary from the train sentences, ShardDataset, train()."""
     from core.shards import read_manifest
-    from model.data import ShardDataset, collate, sentences
+    from model.batch import collate
+    from model.data import ShardDataset, sentences
 
     log = get_logger(STAGE)
-    d = init_distributed()
-    train_params = params["train"]
-    tp = TrainParams.from_params(train_params)
+    dist = init_distributed()
+    section = params["train"]
+    settings = TrainParams.from_params(section)
     board = params["backgrounds"]["board"]
     texts = sentences(shard_dir, "train")
-    tokenizer = build_tokenizer(texts, int(train_params["language"]["max_tokens"]), shard_dir / "train")
+    tokenizer = build_tokenizer(texts, int(section["language"]["max_tokens"]), shard_dir / "train")
     n_train = int(read_manifest(shard_dir)["splits"]["train"])
-    rows = range(min(tp.samples, n_train)) if tp.samples and tp.samples < n_train else None
+    rows = range(min(settings.samples, n_train)) if settings.samples and settings.samples < n_train else None
     dataset = ShardDataset(
         shard_dir,
         "train",
-        input_size=tuple(train_params["input_size"]),
+        input_size=tuple(section["input_size"]),
         tokenizer=tokenizer,
         shuffle=True,
-        seed=tp.seed,
-        batch_size=tp.batch_size,
+        seed=settings.seed,
+        batch_size=settings.batch_size,
         rows=rows,
-        crop=BoardRegion.from_board(board, float(train_params["crop_margin"]))
-        if train_params["frame"] == "board"
-        else None,
+        crop=BoardRegion.from_board(board, float(section["crop_margin"])) if section["frame"] == "board" else None,
     )
-    if rows is not None and d.main:
-        log.info(f"train.samples {tp.samples}: the first {len(rows)} of the {n_train} training samples")
-    config = config_from_params(train_params, vocab_size=len(tokenizer), image_size=dataset.image_size, board=board)
+    if rows is not None and dist.main:
+        log.info(f"train.samples {settings.samples}: the first {len(rows)} of the {n_train} training samples")
+    config = config_from_params(section, vocab_size=len(tokenizer), image_size=dataset.image_size, board=board)
     if tuple(dataset.class_names) != tuple(config.class_names):
         raise InputError(shard_dir / "train", "class_names", f"{dataset.class_names} differ from the model's")
     manifest = json.dumps(read_manifest(shard_dir), sort_keys=True)
     data_id = hashlib.sha256(manifest.encode()).hexdigest()
-    if d.main:
+    if dist.main:
         log.info(
             f"read {len(texts)} training sentences from {shard_dir}/train ({len(dataset.files)} shard files); "
-            f"vocabulary of {len(tokenizer)} words; {tp.iterations} iterations, batch {tp.batch_size} "
-            f"per process, {d.world} process(es)"
+            f"vocabulary of {len(tokenizer)} words; {settings.iterations} iterations, batch {settings.batch_size} "
+            f"per process, {dist.world} process(es)"
         )
     cells = None
-    if config.reach == "cell":
-        cells = cell_table(ik_grid, config.squares, config.levels, dataset.joint_lower, dataset.joint_upper)
-        if d.main:
+    if config.visuomotor.reach == "cell":
+        table = cell_joints(
+            ik_grid, config.board.squares, config.board.levels, dataset.joint_lower, dataset.joint_upper
+        )
+        cells = torch.from_numpy(table)
+        if dist.main:
             log.info(f"cell head: the IK table of {ik_grid} ({len(cells)} cells) as its outputs")
     live_work = state_dir / "live"  # dvclive logs into the resume state; live_dir is replaced only on success
     try:
         outcome = train(
-            config, tokenizer, dataset, collate, tp, models_dir, state_dir, live_work, data_id, d, log, cells
+            config, tokenizer, dataset, collate, settings, models_dir, state_dir, live_work, data_id, dist, log, cells
         )
     finally:
-        if d.world > 1 and torch.distributed.is_initialized():
+        if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
-    if d.main:
+    if dist.main:
         publish_dir(live_work, live_dir)
         log.info(f"published the training curves of {live_work} to {live_dir}")
     return outcome
 
 
-def cell_table(path: Path, squares: int, levels: int, lower: np.ndarray, upper: np.ndarray) -> torch.Tensor:
-    """The IK table's final-step joints per grid cell (x, y, z order), normalised as the shards'."""
-    labels = load_grid_labels(path)
-    cells = [(x, y, z) for x in range(squares) for y in range(squares) for z in range(levels)]
-    missing = [c for c in cells if c not in labels]
-    if missing:
-        raise InputError(path, f"cell {missing[0]}", f"missing ({len(missing)} of {len(cells)} cells)")
-    q = np.stack([labels[c][0] for c in cells])
-    return torch.from_numpy(joints.normalise(q, lower, upper).astype(np.float32))
-
-
-def main() -> None:
-    run(load_params(backgrounds_params.SECTION, train_params.SECTION))
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shards", type=Path, required=True, help="the shards folder (train split)")
+    ap.add_argument("--ik-grid", type=Path, required=True, help="the IK table (the cell head's outputs)")
+    ap.add_argument("--models", type=Path, required=True, help="the model folder")
+    ap.add_argument("--state", type=Path, required=True, help="the resume state's folder")
+    ap.add_argument("--live", type=Path, required=True, help="the dvclive folder (metrics, plots)")
+    args = ap.parse_args(argv)
+    params = load_params(backgrounds_params.SECTION, train_params.SECTION)
+    run(params, args.shards, args.models, args.state, args.live, args.ik_grid)
 
 
 if __name__ == "__main__":

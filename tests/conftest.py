@@ -9,7 +9,7 @@ import pytest
 # before a model or robot test), they crash it with a segmentation fault.
 import torchvision  # noqa: F401,E402  isort: skip
 
-import datagen.robot  # noqa: F401,E402  isort: skip
+import datagen.ik  # noqa: F401,E402  isort: skip
 
 
 @pytest.fixture

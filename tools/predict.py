@@ -149,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         calib = grasp_point = None
         if a.calibration:
-            from datagen.robot import Robot
+            from datagen.ik import Robot
             from pipeline.params import backgrounds as backgrounds_params
             from pipeline.params import load_params
 

@@ -26,7 +26,8 @@ from core.files import write_bytes
 from core.params import ParamsError
 from core.rng import rng_for
 from datagen.etr.language import command, corrupt
-from datagen.etr.treebank import BOARD_CELLS, Block, Command, Layout, Scene, moved_block, treebank_xml
+from datagen.etr.treebank import BOARD_CELLS, Block, Command, Layout, Scene, moved_block
+from datagen.etr.writer import treebank_xml
 
 COMMENTS = ("Ambiguous reference", "Does not match the scene")
 

@@ -90,29 +90,6 @@ class Treebank:
 MAX_WORD_CHARS = 32
 
 
-def reason_class(reason: str) -> str:
-    """A discard reason without its particulars (ids, quoted values, comment text), for counts."""
-    if reason.startswith("annotated as faulty in comments.xml"):
-        return "annotated as faulty in comments.xml"
-    reason = re.sub(r"'[^']*'|\"[^\"]*\"", "'...'", reason)
-    return re.sub(r"-?\d+", "N", reason)
-
-
-def discard_summary(tb: Treebank) -> str:
-    """What was read and what was discarded, counted by kind and reason class, in one line."""
-    kinds = ("layout", "scene", "command")
-    kept = {"layout": len(tb.layouts), "scene": len(tb.scenes), "command": len(tb.commands)}
-    by_kind = {k: Counter(reason_class(d.reason) for d in tb.discarded if d.kind == k) for k in kinds}
-    count = lambda n, kind: f"{n} {kind}{'' if n == 1 else 's'}"
-    read = ", ".join(count(kept[k] + sum(by_kind[k].values()), k) for k in kinds)
-    parts = [
-        f"{count(sum(c.values()), k)} ({'; '.join(f'{n} x {r}' for r, n in c.most_common())})"
-        for k, c in by_kind.items()
-        if c
-    ]
-    return f"read {read}; discarded " + (", ".join(parts) if parts else "nothing")
-
-
 # ---------------------------------------------------------------------------------------------
 # Validation of one layout (also used by the generator's tests)
 
@@ -417,43 +394,3 @@ def read_treebank(path: str | Path, discard_commented: bool = True, max_words: i
         )
         del tb.layouts[lid]
     return tb
-
-
-# ---------------------------------------------------------------------------------------------
-# Writing (the generator's output; the same reader then parses it)
-
-
-def _xml_bytes(root: ET.Element) -> bytes:
-    ET.indent(root, space="  ")
-    return ET.tostring(root, encoding="utf-8", xml_declaration=True) + b"\n"
-
-
-def treebank_xml(
-    layouts: Iterable[Layout], scenes: Iterable[Scene], commands: Iterable[Command], comments: dict[int, str]
-) -> dict[str, bytes]:
-    """The four XML files of a treebank, by file name."""
-    root = ET.Element("layouts")
-    for lay in layouts:
-        el = ET.SubElement(root, "layout", id=str(lay.id))
-        shapes = ET.SubElement(el, "shapes")
-        for b in lay.blocks:
-            ET.SubElement(shapes, b.shape, color=b.color, position=f"{b.x} {b.y} {b.z}")
-    files = {"layouts.xml": _xml_bytes(root)}
-
-    root = ET.Element("scenes")
-    for s in scenes:
-        el = ET.SubElement(root, "scene", id=str(s.id))
-        ET.SubElement(el, "before", layoutId=str(s.before))
-        ET.SubElement(el, "after", layoutId=str(s.after))
-    files["scenes.xml"] = _xml_bytes(root)
-
-    root = ET.Element("commands")
-    for c in commands:
-        ET.SubElement(root, "command", id=str(c.id), sceneId=str(c.scene_id), text=c.text)
-    files["commands.xml"] = _xml_bytes(root)
-
-    root = ET.Element("comments")
-    for cid, comment in sorted(comments.items()):
-        ET.SubElement(root, "command", id=str(cid), comment=comment)
-    files["comments.xml"] = _xml_bytes(root)
-    return files

@@ -59,16 +59,16 @@ class RenderConfig:
             contrast=_pair(bp, "contrast"),
             lightness=_pair(bp, "lightness"),
         )
-        mp, sp = r["material"], r["shadow"]
+        material_ranges, shadow_ranges = r["material"], r["shadow"]
         cfg = cls(
             board=Board.from_params(params["backgrounds"]["board"]),
             noise=NoiseRanges.from_params(r["noise"]),
             light=light,
             jpeg_quality=int(r["jpeg_quality"]),
-            roughness=float(mp["roughness"]),
-            grain=float(mp["grain"]),
-            shadow=_pair(sp, "strength"),
-            shadow_blur_px=float(sp["blur_px"]),
+            roughness=float(material_ranges["roughness"]),
+            grain=float(material_ranges["grain"]),
+            shadow=_pair(shadow_ranges, "strength"),
+            shadow_blur_px=float(shadow_ranges["blur_px"]),
             workers=int(r["workers"]),
         )
         return cfg

@@ -16,7 +16,13 @@ from core.errors import InputError
 from core.tables import check_layouts, require_columns
 from datagen.render.specs import BlockSpec, SampleSpec
 
-SAMPLE_COLUMNS = ("sample_id", "layout_id", "background_id", "variant", "target_block_id")
+RENDER_COLUMNS = (  # the samples' columns render reads
+    "sample_id",
+    "layout_id",
+    "background_id",
+    "variant",
+    "target_block_id",
+)
 
 
 def layout_blocks(layouts: Any, board: Board, file: str = "layouts.parquet") -> dict[int, tuple[BlockSpec, ...]]:
@@ -31,7 +37,7 @@ def sample_specs(
     samples: Any, blocks_by_layout: Mapping[int, tuple[BlockSpec, ...]], file: str = "samples.parquet"
 ) -> list[SampleSpec]:
     """One SampleSpec per row of `samples` (in row order), checked against the layouts."""
-    require_columns(samples, file, SAMPLE_COLUMNS)
+    require_columns(samples, file, RENDER_COLUMNS)
     if samples["sample_id"].duplicated().any():
         dup = samples.loc[samples["sample_id"].duplicated(), "sample_id"].iloc[0]
         raise InputError(file, f"sample {dup}", "duplicate sample_id")
@@ -57,7 +63,7 @@ class Calibration:
     image_size: tuple[int, int]
 
 
-def read_calibration(json_path: str | os.PathLike, photo_shape: Sequence[int]) -> Calibration:
+def photo_calibration(json_path: str | os.PathLike, photo_shape: Sequence[int]) -> Calibration:
     """The calibration of an undistorted photo (its `dist` is not used: the photo is ideal
     pinhole), read by core.camera.read_calibration and checked against the photo's size."""
     c = camera.read_calibration(json_path)

@@ -68,6 +68,18 @@ def load_grid_labels(path: Path) -> dict[tuple[int, int, int], tuple[np.ndarray,
     return out
 
 
+def cell_joints(path: Path, squares: int, levels: int, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The IK table's final-step joints per grid cell (x, y, z order), normalised as the shards'
+    (float32, cells x joints)."""
+    labels = load_grid_labels(path)
+    cells = [(x, y, z) for x in range(squares) for y in range(squares) for z in range(levels)]
+    missing = [c for c in cells if c not in labels]
+    if missing:
+        raise InputError(path, f"cell {missing[0]}", f"missing ({len(missing)} of {len(cells)} cells)")
+    q = np.stack([labels[c][0] for c in cells])
+    return joints.normalise(q, lower, upper).astype(np.float32)
+
+
 def load_actual_labels(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray, float, bool]]:
     """actual.parquet at the final step as {sample_id: (q, q_norm, error_m, reachable)}."""
     df = read_table(path)

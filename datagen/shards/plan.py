@@ -18,8 +18,8 @@ from core.errors import InputError
 from core.log import get_logger
 from core.renders import COLUMNS as RENDER_COLUMNS
 from core.rng import rng_for
-from core.shards import SCHEMA, SPLITS
-from core.tables import read_table
+from core.shards import SCHEMA
+from core.tables import SPLITS, read_table
 from datagen.shards.config import STAGE, ShardParams
 from datagen.shards.inputs import jpeg_size, normalise_render_row
 

@@ -19,13 +19,14 @@ from tqdm import tqdm
 from core import blocks, joints, nico_arm
 from core.errors import InputError
 from core.files import file_sha256, make_temp_dir, remove_stale_temps
-from core.shards import FORMAT_VERSION, JOINT_NORMALISATION, METADATA_KEY, SCHEMA, SPLITS
+from core.shards import FORMAT_VERSION, JOINT_NORMALISATION, METADATA_KEY, SCHEMA
+from core.tables import SPLITS
 from datagen.shards.config import ShardParams
 from datagen.shards.inputs import jpeg_size
 from datagen.shards.plan import Plan
 
 
-def joint_range(meta: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+def training_joint_range(meta: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     """(min, max) per joint, radians, over the training split's labels: the normalisation of
     `joints_norm` (a joint that never moves in the training split keeps a 1 rad range)."""
     train = meta[meta["split"] == "train"]
@@ -106,7 +107,7 @@ def write_shards(
 
     Writes into a temporary folder beside `out_dir` and swaps it in at the end, so an interrupted
     run leaves the previous shards (or none) and never a mix. Returns the files per split and the
-    finished temporary folder, which the caller completes (manifest) and swaps in (_swap_in).
+    finished temporary folder, which the caller completes (manifest) and swaps in (swap_in).
     """
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -197,7 +198,8 @@ def write_shards(
         raise
 
 
-def _swap_in(tmp: Path, out_dir: Path) -> None:
+def swap_in(tmp: Path, out_dir: Path) -> None:
+    """Replace `out_dir` by the finished folder `tmp` (the old one moved aside, then removed)."""
     trash = None
     if out_dir.exists():
         trash = tmp.with_name(f".{out_dir.name}.{os.getpid()}.old_swap.tmp")  # a stale one: remove_stale_temps
@@ -249,7 +251,7 @@ def build_manifest(
 def normalise_plan(plan: Plan, calib_dir: Path) -> None:
     """The training split's joint min/max into the plan and every row's joints_norm; the cameras
     of the backgrounds in use."""
-    plan.joint_min, plan.joint_max = joint_range(plan.meta)
+    plan.joint_min, plan.joint_max = training_joint_range(plan.meta)
     normalise_joints(plan.meta, plan.joint_min, plan.joint_max)
     bgs = list(dict.fromkeys(plan.meta["background_id"]))
     plan.cameras = read_cameras(calib_dir, bgs, plan.image_size)

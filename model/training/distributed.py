@@ -31,8 +31,8 @@ def init_distributed() -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def pick_device(d: Dist) -> torch.device:
-    """CUDA (this process's GPU) when available, else the CPU."""
+def process_device(d: Dist) -> torch.device:
+    """This process's device: its GPU (by local rank) when CUDA is available, else the CPU."""
     if torch.cuda.is_available():
         torch.cuda.set_device(d.local_rank % torch.cuda.device_count())
         return torch.device("cuda", d.local_rank % torch.cuda.device_count())

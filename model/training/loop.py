@@ -23,7 +23,7 @@ from model.checkpoint import model_record, save_record, unwrap
 from model.config import ModelConfig
 from model.network import build_model, parameter_count
 from model.training.batches import Batches, to_device
-from model.training.distributed import Dist, all_mean, pick_device
+from model.training.distributed import Dist, all_mean, process_device
 from model.training.optim import make_optimizer, make_scheduler, warmup_factor
 from model.training.params import TrainParams
 from model.training.state import STATE_FILE, read_state, save_state
@@ -52,12 +52,12 @@ def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.Path
     return tok
 
 
-def fingerprint(config: ModelConfig, tp: TrainParams, data_id: str, world: int) -> str:
+def fingerprint(config: ModelConfig, settings: TrainParams, data_id: str, world: int) -> str:
     """What a resume state must match: everything that shapes the run except its length and
     its bookkeeping (so raising `iterations` continues a finished run)."""
     run = {
         k: v
-        for k, v in asdict(tp).items()
+        for k, v in asdict(settings).items()
         if k not in ("iterations", "checkpoint_every", "log_every", "workers", "worker_start")
     }
     text = json.dumps(
@@ -94,7 +94,7 @@ def train(
     tokenizer: Tokenizer,
     dataset: Any,
     collate: Callable,
-    tp: TrainParams,
+    settings: TrainParams,
     models_dir: Path,
     state_dir: Path,
     live_dir: Path,
@@ -107,34 +107,35 @@ def train(
     `cell_joints`: the IK table (normalised joints per grid cell) that a cell head outputs."""
     log = log or get_logger(STAGE)
     d = dist or Dist()
-    device = pick_device(d)
+    device = process_device(d)
     watch = Stopwatch()
-    seed = int(rng_for(tp.seed, "train", "init").integers(2**31))
+    seed = int(rng_for(settings.seed, "train", "init").integers(2**31))
     torch.manual_seed(seed)
-    model = build_model(config, tp.pretrained).to(device)
-    if config.reach == "cell":
+    model = build_model(config, settings.pretrained).to(device)
+    if config.visuomotor.reach == "cell":
         if cell_joints is None:
             raise ValueError("a cell head needs the IK table (cell_joints)")
         model.visuomotor.set_cell_joints(cell_joints)
     if d.main:
         log.info(
             f"model: {config.backbone} at {config.input_size[0]}x{config.input_size[1]}, fusion "
-            f"{config.fusion}, {parameter_count(model) / 1e6:.1f}M parameters "
+            f"{config.visuomotor.fusion}, {parameter_count(model) / 1e6:.1f}M parameters "
             f"(visuomotor head {parameter_count(model.visuomotor) / 1e6:.1f}M), device {device}, "
             f"{d.world} process(es)"
         )
-        if tp.pretrained:
-            log.info(f"backbone weights from {tp.pretrained}")
+        if settings.pretrained:
+            log.info(f"backbone weights from {settings.pretrained}")
         else:
             log.info("no train.pretrained given: the backbone starts from random weights (no ImageNet)")
-        for task, w in (("reg", config.loss_reg), ("cls", config.loss_cls), ("vis", config.loss_vis)):
+        for task, w in (("reg", config.loss.reg), ("cls", config.loss.cls), ("vis", config.loss.vis)):
             if w == 0:
                 log.info(f"loss weight {task} = 0: that task is off (its head gets no gradient)")
-        if config.loss_ground and config.fusion != "grounded":
-            log.info(f"loss weight ground = {config.loss_ground} is unused: fusion {config.fusion} has no grounding")
-    opt = make_optimizer(model, tp)
-    sched = make_scheduler(opt, tp)
-    fp = fingerprint(config, tp, data_id, d.world)
+        fusion, ground = config.visuomotor.fusion, config.loss.ground
+        if ground and fusion != "grounded":
+            log.info(f"loss weight ground = {ground} is unused: fusion {fusion} has no grounding")
+    opt = make_optimizer(model, settings)
+    sched = make_scheduler(opt, settings)
+    fp = fingerprint(config, settings, data_id, d.world)
 
     # Resume from the last checkpoint when it belongs to this configuration.
     step, epochs, positions = 0, [0] * d.world, [0] * d.world
@@ -156,9 +157,10 @@ def train(
                 torch.cuda.set_rng_state(state["cuda_rng"][d.rank])
             if d.main:
                 log.info(f"resuming from {state_path} at step {step} (epoch {epochs[0]}, position {positions[0]})")
-                if step > tp.iterations:
+                if step > settings.iterations:
                     log.info(
-                        f"the saved step {step} is past train.iterations={tp.iterations}: writing that model as it is"
+                        f"the saved step {step} is past train.iterations={settings.iterations}: "
+                        "writing that model as it is"
                     )
     resumed_from = step
 
@@ -173,18 +175,26 @@ def train(
             truncate_dvclive(live_dir, resumed_from)
         live = Live(dir=str(live_dir), resume=bool(resumed_from), dvcyaml=None, save_dvc_exp=False, report=None)
 
-    batches = Batches(dataset, collate, tp.batch_size, tp.workers, epochs[d.rank], positions[d.rank], tp.worker_start)
+    batches = Batches(
+        dataset,
+        collate,
+        settings.batch_size,
+        settings.workers,
+        epochs[d.rank],
+        positions[d.rank],
+        settings.worker_start,
+    )
     base_lrs = [g["lr"] for g in opt.param_groups]  # the scheduled rates; warm-up scales a copy
     sums: dict[str, float] = {}
     count = 0
-    monitor = "vis" if config.loss_vis > 0 else "total"
+    monitor = "vis" if config.loss.vis > 0 else "total"
     last: dict[str, float] = {}
     step_times: list[float] = []
-    bar = tqdm(total=tp.iterations, initial=step, desc="train", unit="it", disable=not d.main, dynamic_ncols=True)
+    bar = tqdm(total=settings.iterations, initial=step, desc="train", unit="it", disable=not d.main, dynamic_ncols=True)
     try:
-        while step < tp.iterations:
+        while step < settings.iterations:
             batch = next(batches)
-            inputs = to_device(batch, device, (config.squares, config.levels))
+            inputs = to_device(batch, device, (config.board.squares, config.board.levels))
             losses, _ = model(
                 inputs["images"],
                 inputs["tokens"],
@@ -202,16 +212,16 @@ def train(
                 )
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
-            if tp.grad_clip > 0:
-                nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], tp.grad_clip)
-            ramp = warmup_factor(step, tp.warmup)
+            if settings.grad_clip > 0:
+                nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], settings.grad_clip)
+            ramp = warmup_factor(step, settings.warmup)
             for g, base in zip(opt.param_groups, base_lrs):
                 g["lr"] = base * ramp if ramp < 1 else g["lr"]
             opt.step()
             if ramp < 1:
                 for g, base in zip(opt.param_groups, base_lrs):
                     g["lr"] = base
-            if tp.schedule == "cosine":
+            if settings.schedule == "cosine":
                 sched.step()
                 base_lrs = [g["lr"] for g in opt.param_groups]
             step += 1
@@ -223,7 +233,7 @@ def train(
             window["n"] = window.get("n", 0.0) + 1
             bar.update(1)
 
-            if step % tp.log_every == 0 or step == tp.iterations:
+            if step % settings.log_every == 0 or step == settings.iterations:
                 means = all_mean({k: v / count for k, v in sums.items()}, d, device)
                 last = means
                 sums, count = {}, 0
@@ -235,10 +245,10 @@ def train(
                     live.log_metric("train/lr", lr)
                     live.make_summary()
                 bar.set_postfix({k: f"{v:.4f}" for k, v in means.items()} | {"lr": f"{lr:.1e}"})
-            if step % tp.plateau_every == 0:
+            if step % settings.plateau_every == 0:
                 n = window.pop("n")
                 metric = all_mean({monitor: window[monitor] / n}, d, device)[monitor]
-                if tp.schedule == "plateau":
+                if settings.schedule == "plateau":
                     sched.step(metric)
                     base_lrs = [g["lr"] for g in opt.param_groups]
                 if d.main:
@@ -247,7 +257,7 @@ def train(
                         f"lr {opt.param_groups[0]['lr']:.2e}"
                     )
                 window = {}
-            if step % tp.checkpoint_every == 0 or step == tp.iterations:
+            if step % settings.checkpoint_every == 0 or step == settings.iterations:
                 save_state(state_path, model, opt, sched, step, batches, window, fp, d)
     finally:
         bar.close()
@@ -259,7 +269,7 @@ def train(
             torch.distributed.broadcast(buf, 0)
 
     if d.main:
-        write_models(models_dir, model, config, tokenizer, step, tp, d, joint_limits(dataset))
+        write_models(models_dir, model, config, tokenizer, step, settings, d, joint_limits(dataset))
         if live is not None:
             live.end()
         log.info(
@@ -290,7 +300,7 @@ def write_models(
     config: ModelConfig,
     tokenizer: Tokenizer,
     step: int,
-    tp: TrainParams,
+    settings: TrainParams,
     d: Dist,
     joints: dict[str, Any] | None = None,
 ) -> None:
@@ -300,5 +310,5 @@ def write_models(
     tokenizer.save(models_dir / "vocab.json")
     write_json(
         models_dir / "config.json",
-        {"model": config.to_dict(), "train": asdict(tp), "step": step, "world_size": d.world},
+        {"model": config.to_dict(), "train": asdict(settings), "step": step, "world_size": d.world},
     )

@@ -11,35 +11,35 @@ from torch import nn
 from model.training.params import TrainParams
 
 
-def make_optimizer(model: nn.Module, tp: TrainParams) -> torch.optim.Optimizer:
+def make_optimizer(model: nn.Module, settings: TrainParams) -> torch.optim.Optimizer:
     """Adam (or AdamW) over the parameters that train (heads of tasks switched off are left out);
     with weight decay, norms and biases are not decayed.
 
     fused=True: the same update in one kernel; on the CPU it cuts the step of the paper's
     ~390M-parameter model by several seconds (the 365M-weight fusion layer dominates)."""
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    if tp.weight_decay > 0:
+    if settings.weight_decay > 0:
         groups = [
-            {"params": [p for _, p in named if p.ndim > 1], "weight_decay": tp.weight_decay},
+            {"params": [p for _, p in named if p.ndim > 1], "weight_decay": settings.weight_decay},
             {"params": [p for _, p in named if p.ndim <= 1], "weight_decay": 0.0},
         ]
     else:
         groups = [{"params": [p for _, p in named]}]
-    cls = torch.optim.AdamW if tp.optimizer == "adamw" else torch.optim.Adam
-    no_decay: dict[str, Any] = {} if tp.weight_decay > 0 else {"weight_decay": 0.0}
-    return cls(groups, lr=tp.lr, betas=tp.betas, eps=tp.eps, fused=True, **no_decay)
+    cls = torch.optim.AdamW if settings.optimizer == "adamw" else torch.optim.Adam
+    no_decay: dict[str, Any] = {} if settings.weight_decay > 0 else {"weight_decay": 0.0}
+    return cls(groups, lr=settings.lr, betas=settings.betas, eps=settings.eps, fused=True, **no_decay)
 
 
-def make_scheduler(opt: torch.optim.Optimizer, tp: TrainParams) -> Any:
+def make_scheduler(opt: torch.optim.Optimizer, settings: TrainParams) -> Any:
     """plateau: reduce on plateau of the monitored loss, stepped once per `plateau_every`
     iterations (the paper); cosine: per-iteration cosine decay to 0 at `iterations`. Warm-up is
     applied on top by `warmup_factor`."""
-    if tp.schedule == "cosine":
+    if settings.schedule == "cosine":
         return torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, tp.iterations) / tp.iterations))
+            opt, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, settings.iterations) / settings.iterations))
         )
     return torch.optim.lr_scheduler.ReduceLROnPlateau(
-        opt, mode="min", factor=tp.plateau_factor, patience=tp.plateau_patience
+        opt, mode="min", factor=settings.plateau_factor, patience=settings.plateau_patience
     )
 
 

@@ -1,35 +1,40 @@
-"""Schema of params.yaml `train`: the model (model.config's keys), the optimiser and the schedule."""
+"""Schema of params.yaml `train`: the model (model.config's keys, with the rules the config's
+fields carry: each range rule is defined once, there), the optimiser and the schedule."""
 
 from __future__ import annotations
 
 from core.params import Bool, Choice, Float, Int, Nullable, Section, Seq, Spec, Text
-from model.config import BACKBONES, DECODES, FUSIONS, NORMS, REACHES
+from model.config import AnchorConfig, LanguageConfig, LossConfig, ModelConfig, VisuomotorConfig
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
 WORKER_STARTS = ("spawn", "forkserver", "fork")
 FRAMES = ("image", "board")  # what the model sees: the whole image, or its board crop (core.crop)
+MODEL = ModelConfig.rules()
+ANCHORS, LANGUAGE, VISUOMOTOR, LOSS = (
+    part.rules() for part in (AnchorConfig, LanguageConfig, VisuomotorConfig, LossConfig)
+)
+
+
+def rules_of(rules: dict[str, Spec], *names: str) -> dict[str, Spec]:
+    """The config's rules of `names`, in this order (the order of the checked params)."""
+    return {name: rules[name] for name in names}
+
 
 SECTION: dict[str, Spec] = {
     "train": Section(
         {
-            "backbone": Choice(BACKBONES),
+            "backbone": MODEL["backbone"],
             "pretrained": Nullable(Text()),
-            "norm": Choice(NORMS),
-            "trainable_layers": Int(lo=0, hi=5),
-            "fpn_channels": Int(lo=8),
-            "pyramid_levels": Int(lo=3, hi=5),
-            "head_depth": Int(lo=1, hi=4),
+            **rules_of(MODEL, "norm", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
             "frame": Choice(FRAMES),
-            "crop_margin": Float(lo=0),
-            "input_size": Seq(Int(lo=32), length=2),
-            "size_divisible": Int(lo=32),
+            **rules_of(MODEL, "crop_margin", "input_size", "size_divisible"),
             "iterations": Int(lo=1),
             "batch_size": Int(lo=1),
             "samples": Int(lo=0),
             "seed": Int(lo=0),
-            "loss": Section({k: Float(lo=0) for k in ("reg", "cls", "vis", "ground")}),
-            "smooth_l1_beta": Float(lo=0, lo_open=True),
+            "loss": Section(rules_of(LOSS, "reg", "cls", "vis", "ground")),
+            "smooth_l1_beta": MODEL["smooth_l1_beta"],
             "optimizer": Section(
                 {
                     "name": Choice(OPTIMIZERS),
@@ -49,40 +54,14 @@ SECTION: dict[str, Spec] = {
             "log_every": Int(lo=1),
             "workers": Int(lo=0),
             "worker_start": Choice(WORKER_STARTS),
-            "anchors": Section(
-                {
-                    "sizes": Seq(Float(lo=0, lo_open=True), min_len=3),
-                    "ratios": Seq(Float(lo=0, lo_open=True), min_len=1),
-                    "scales": Seq(Float(lo=0, lo_open=True), min_len=1),
-                    "scale_with_input": Bool(),
-                }
-            ),
-            "language": Section(
-                {
-                    "max_tokens": Int(lo=1),
-                    "d_model": Int(lo=1),
-                    "heads": Int(lo=1),
-                    "layers": Int(lo=1),
-                    "ff_dim": Int(lo=1),
-                    "dropout": Float(lo=0, hi=1, hi_open=True),
-                }
-            ),
+            "anchors": Section({**rules_of(ANCHORS, "sizes", "ratios", "scales"), "scale_with_input": Bool()}),
+            "language": Section(rules_of(LANGUAGE, "max_tokens", "d_model", "heads", "layers", "ff_dim", "dropout")),
             "visuomotor": Section(
-                {
-                    "fusion": Choice(FUSIONS),
-                    "reach": Choice(REACHES),
-                    "teacher_forcing": Float(lo=0, hi=1),
-                    "feature_dim": Int(lo=0),
-                    "replay": Int(lo=0),
-                    "replay_batch": Int(lo=1),
-                    "class_prior": Bool(),
-                    "decode": Choice(DECODES),
-                    "camera": Bool(),
-                    "visual_nodes": Int(lo=1),
-                    "semantic_nodes": Int(lo=1),
-                    "hidden": Seq(Int(lo=1), min_len=1),
-                    "pooled_size": Seq(Int(lo=1), length=2),
-                }
+                rules_of(
+                    VISUOMOTOR,
+                    *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
+                    *("decode", "camera", "visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
+                )
             ),
         }
     )

@@ -98,3 +98,17 @@ def test_an_input_error_is_one_line_whatever_the_input_holds():
     e = InputError("params.yaml", "backgrounds.\n", "unknown key\r\nexpected one of ...")
     assert str(e) == "params.yaml: backgrounds.\\n: unknown key\\r\\nexpected one of ..."
     assert e.element == "backgrounds.\n"
+
+
+def test_stage_paths_are_the_options_of_dvc_yamls_commands():
+    from pathlib import Path
+
+    from core.workspace import stage_paths
+    from tests.fixtures.imports import ROOT
+
+    train = stage_paths("train", ROOT / "dvc.yaml")
+    assert set(train) == {"shards", "ik_grid", "models", "state", "live"}
+    assert train["ik_grid"] == Path("data/ik/grid.parquet")
+    assert "background" not in stage_paths("render", ROOT / "dvc.yaml")  # the foreach item is no path
+    with pytest.raises(InputError, match="stage 'nope'"):
+        stage_paths("nope", ROOT / "dvc.yaml")

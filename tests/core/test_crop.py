@@ -16,9 +16,9 @@ OUT = (384, 224)
 
 
 def cameras() -> list[dict]:
-    """Cameras drawn as the synthetic photos' are (datagen.scenery: 4 training, 3 validation
+    """Cameras drawn as the synthetic photos' are (datagen.backgrounds: 4 training, 3 validation
     poses near the robot's eyes), K at the stored 990 x 540."""
-    from datagen.scenery.cameras import CameraModel, board_to_camera, training_camera, validation_camera
+    from datagen.backgrounds.cameras import CameraModel, board_to_camera, training_camera, validation_camera
     from pipeline.params.all_sections import load_all_params
 
     p = load_all_params()["backgrounds"]

@@ -150,22 +150,25 @@ def test_any_value_anywhere_passes_or_is_a_params_error(tmp_path, key, value):
 
 # each stage with a bad key in a section it reads: it stops at once, exit 1, one line, no traceback
 STAGES = [
-    ("etr", [], "etr.max_words"),
-    ("backgrounds", [], "backgrounds.supersample"),
-    ("calibrate", ["bg00"], "calibrate.min_views"),
-    ("render", ["--background", "bg00"], "render.workers"),
-    ("ik", [], "ik.workers"),
-    ("shards", [], "shards.rows_per_file"),
-    ("train", [], "train.iterations"),
-    ("evaluate", [], "evaluate.batch_size"),
+    ("etr", None, "etr.max_words"),
+    ("backgrounds", None, "backgrounds.supersample"),
+    ("calibrate", "bg00", "calibrate.min_views"),
+    ("render", "bg00", "render.workers"),
+    ("ik", None, "ik.workers"),
+    ("shards", None, "shards.rows_per_file"),
+    ("train", None, "train.iterations"),
+    ("evaluate", None, "evaluate.batch_size"),
 ]
 
 
-@pytest.mark.parametrize("stage, args, key", STAGES)
-def test_every_stage_stops_on_bad_params_before_any_work(tmp_path, stage, args, key):
+@pytest.mark.parametrize("stage, item, key", STAGES)
+def test_every_stage_stops_on_bad_params_before_any_work(tmp_path, stage, item, key):
+    """Each stage run as dvc.yaml runs it (its paths, its foreach item)."""
+    from tests.fixtures.pipeline_repo import stage_args
+
     write(tmp_path, with_value(key, "abc"))
     r = subprocess.run(
-        [sys.executable, "-m", f"pipeline.{stage}", *args],
+        [sys.executable, "-m", f"pipeline.{stage}", *stage_args(stage, item)],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -189,10 +192,10 @@ def test_the_classes_that_stages_build_from_params_have_no_defaults():
 
     from core.board import Board
     from core.noise import NoiseRanges
+    from datagen.backgrounds import Sensor
     from datagen.etr.generator import GeneratorParams
+    from datagen.ik import IKParams, IKSettings
     from datagen.render import LightRanges, RenderConfig
-    from datagen.robot import IKParams, IKSettings
-    from datagen.scenery import Sensor
     from datagen.shards.config import ShardParams
     from evaluation.params import EvalParams
     from model.training import TrainParams
@@ -230,7 +233,8 @@ def test_the_model_config_from_params_uses_no_default():
     with pytest.raises(KeyError, match="max_tokens"):
         config_from_params(train, vocab_size=10, image_size=(990, 540), board=RAW["backgrounds"]["board"])
     cfg = config_from_params(RAW["train"], vocab_size=10, image_size=(990, 540), board=RAW["backgrounds"]["board"])
-    assert cfg.max_tokens == RAW["train"]["language"]["max_tokens"] and cfg.fpn_channels == RAW["train"]["fpn_channels"]
+    assert cfg.language.max_tokens == RAW["train"]["language"]["max_tokens"]
+    assert cfg.fpn_channels == RAW["train"]["fpn_channels"]
 
 
 def test_floats_are_read_as_dvc_writes_them(tmp_path):

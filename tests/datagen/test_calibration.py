@@ -12,9 +12,19 @@ import pytest
 
 from core.board import Board
 from core.errors import InputError
-from datagen import calibration as cal
-from pipeline import calibrate as stage
-from pipeline.backgrounds import synthesize
+from datagen.backgrounds.synthetic import synthesize
+from datagen.calibration import (
+    Intrinsics,
+    detect_corners,
+    grid_symmetries,
+    line_straightness,
+    photos,
+    pose_errors,
+    resolve_orientation,
+    solve_pose,
+    square_parity_contrast,
+    to_gray,
+)
 from pipeline.params import calibrate as calibrate_schema
 from pipeline.params.all_sections import load_all_params
 
@@ -44,7 +54,7 @@ def flat_board_image(rvec: np.ndarray, tvec: np.ndarray, size=(1920, 1080)) -> n
 
 def pose_looking_from(camera_in_board: np.ndarray, roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """rvec, tvec of a camera at `camera_in_board` looking at the board centre."""
-    from datagen.scenery import look_at
+    from datagen.backgrounds import look_at
 
     c = np.array([BOARD.side / 2, BOARD.side / 2, 0])
     T_cb = look_at(camera_in_board, c, roll, up=(0, 1, 0))  # camera -> board
@@ -60,12 +70,12 @@ def test_orientation_follows_board_frame(cam_xy, roll):
     order: the recovered pose equals the true one for cameras on the robot's side."""
     rvec, tvec = pose_looking_from(np.array([*cam_xy, 0.45]), roll)
     img = flat_board_image(rvec, tvec)
-    corners, _ = cal.detect_corners(cal.to_gray(img), BOARD)
-    for name, p in cal.grid_symmetries(BOARD.squares - 1).items():
-        orient = cal.resolve_orientation(cal.to_gray(img), corners[p], BOARD, K)
+    corners, _ = detect_corners(to_gray(img), BOARD)
+    for name, p in grid_symmetries(BOARD.squares - 1).items():
+        orient = resolve_orientation(to_gray(img), corners[p], BOARD, K)
         ordered = corners[p][orient.order]
-        pose = cal.solve_pose(BOARD.inner_corners(), ordered, K, 2.0, 0.999, 200)
-        rot, trans = cal.pose_errors({"rvec": pose.rvec, "tvec": pose.tvec}, {"rvec": rvec, "tvec": tvec})
+        pose = solve_pose(BOARD.inner_corners(), ordered, K, 2.0, 0.999, 200)
+        rot, trans = pose_errors({"rvec": pose.rvec, "tvec": pose.tvec}, {"rvec": rvec, "tvec": tvec})
         assert rot < 0.1 and trans < 1e-3, f"detector order {name} resolved wrongly ({orient.name})"
         assert len(orient.rejected) == 7
 
@@ -75,12 +85,12 @@ def test_orientation_parity_rejects_wrong_colouring():
     never chosen: square (0, 0) must be dark."""
     rvec, tvec = pose_looking_from(np.array([0.12, 0.45, 0.45]))
     img = flat_board_image(rvec, tvec)
-    corners, _ = cal.detect_corners(cal.to_gray(img), BOARD)
-    orient = cal.resolve_orientation(cal.to_gray(img), corners, BOARD, K)
+    corners, _ = detect_corners(to_gray(img), BOARD)
+    orient = resolve_orientation(to_gray(img), corners, BOARD, K)
     good = corners[orient.order]
-    assert cal.square_parity_contrast(cal.to_gray(img), good, BOARD) > 100
-    turned = good[cal.grid_symmetries(BOARD.squares - 1)["rot90"]]
-    assert cal.square_parity_contrast(cal.to_gray(img), turned, BOARD) < -100
+    assert square_parity_contrast(to_gray(img), good, BOARD) > 100
+    turned = good[grid_symmetries(BOARD.squares - 1)["rot90"]]
+    assert square_parity_contrast(to_gray(img), turned, BOARD) < -100
 
 
 def test_pnp_ransac_rejects_outliers():
@@ -90,28 +100,26 @@ def test_pnp_ransac_rejects_outliers():
     px = px.reshape(-1, 2) + np.random.default_rng(0).normal(0, 0.05, (len(obj), 2))
     bad = [3, 17, 30, 41, 48]
     px[bad] += [[12, -9], [-15, 4], [8, 8], [0, 20], [-11, -11]]
-    pose = cal.solve_pose(obj, px, K, 2.0, 0.999, 500)
+    pose = solve_pose(obj, px, K, 2.0, 0.999, 500)
     assert sorted(set(range(49)) - set(pose.inliers.tolist())) == bad
-    rot, trans = cal.pose_errors({"rvec": pose.rvec, "tvec": pose.tvec}, {"rvec": rvec, "tvec": tvec})
+    rot, trans = pose_errors({"rvec": pose.rvec, "tvec": pose.tvec}, {"rvec": rvec, "tvec": tvec})
     assert rot < 0.05 and trans < 5e-4 and pose.rmse_px < 0.1
 
 
 def test_line_straightness():
     g = np.stack(np.meshgrid(np.arange(7.0), np.arange(7.0)), -1).reshape(-1, 2) * 50
-    assert cal.line_straightness(g, 7) < 1e-9
+    assert line_straightness(g, 7) < 1e-9
     bent = g.copy()
     bent[24] += [0, 3]  # middle corner off its row by 3 px
-    assert 1.5 < cal.line_straightness(bent, 7) < 3.0
+    assert 1.5 < line_straightness(bent, 7) < 3.0
 
 
-def test_missing_board_stops_with_named_photo(tmp_path, monkeypatch):
-    monkeypatch.setattr(stage, "BACKGROUNDS", tmp_path)
-    monkeypatch.setattr(stage, "OUT", tmp_path / "cal")
+def test_missing_board_stops_with_named_photo(tmp_path):
     img = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
     cv2.imwrite(str(tmp_path / "bgX.png"), cv2.GaussianBlur(img, (0, 0), 3))
-    intr = cal.Intrinsics(K, np.zeros(5), 0.0, [], {}, [])
+    intr = Intrinsics(K, np.zeros(5), 0.0, [], {}, [])
     with pytest.raises(InputError) as e:
-        stage.calibrate_one("bgX", intr, BOARD, PARAMS["calibrate"])
+        photos.calibrate_background("bgX", intr, BOARD, PARAMS["calibrate"], tmp_path, tmp_path / "cal")
     msg = str(e.value)
     assert "bgX.png" in msg and "not found" in msg and "findChessboardCornersSB" in msg and "half size" in msg
     assert not (tmp_path / "cal" / "bgX.json").exists()
@@ -119,10 +127,10 @@ def test_missing_board_stops_with_named_photo(tmp_path, monkeypatch):
 
 def test_known_intrinsics_and_bad_mode():
     cfg = {"intrinsics": "known", "known": {"K": K.tolist(), "dist": [0, 0, 0, 0, 0]}}
-    intr = stage.shared_intrinsics(cfg, BOARD, (1920, 1080))
+    intr = photos.shared_intrinsics(cfg, BOARD, (1920, 1080), Path("views"))
     assert np.allclose(intr.K, K) and intr.views_used == []
     with pytest.raises(InputError, match="calibrate.known: null: expected"):
-        stage.shared_intrinsics({"intrinsics": "known", "known": None}, BOARD, (1920, 1080))
+        photos.shared_intrinsics({"intrinsics": "known", "known": None}, BOARD, (1920, 1080), Path("views"))
     with pytest.raises(InputError, match="calibrate.intrinsics: 'guess' \\(a text\\): expected one of views, known"):
         calibrate_schema.SECTION["calibrate"].check({**PARAMS["calibrate"], "intrinsics": "guess"}, "calibrate")
 
@@ -132,13 +140,13 @@ def calibrated(tmp_path_factory):
     """All 15 synthetic photos + views rendered and calibrated in a temporary folder."""
     root = tmp_path_factory.mktemp("bg")
     synthesize(PARAMS, root / "backgrounds")
-    mp = pytest.MonkeyPatch()
-    mp.setattr(stage, "BACKGROUNDS", root / "backgrounds")
-    mp.setattr(stage, "OUT", root / "calibration")
-    intr = stage.shared_intrinsics(PARAMS["calibrate"], BOARD, (1920, 1080))
-    records = {i: stage.calibrate_one(i, intr, BOARD, PARAMS["calibrate"]) for i in PARAMS["backgrounds"]["ids"]}
+    bg, out = root / "backgrounds", root / "calibration"
+    intr = photos.shared_intrinsics(PARAMS["calibrate"], BOARD, (1920, 1080), bg / "views")
+    records = {
+        i: photos.calibrate_background(i, intr, BOARD, PARAMS["calibrate"], bg, out)
+        for i in PARAMS["backgrounds"]["ids"]
+    }
     yield root, records
-    mp.undo()
 
 
 def test_accuracy_on_all_backgrounds(calibrated):
@@ -148,7 +156,7 @@ def test_accuracy_on_all_backgrounds(calibrated):
     assert len(records) == 15
     for bg_id, rec in records.items():
         truth = json.loads((root / "backgrounds" / "truth" / f"{bg_id}.json").read_text())
-        rot, trans = cal.pose_errors(rec, truth)
+        rot, trans = pose_errors(rec, truth)
         assert rot <= 0.3, (bg_id, rot)
         assert trans <= 0.003, (bg_id, trans)
         assert rec["reproj_rmse_px"] <= 0.5 and rec["inliers"] == 49, bg_id
@@ -157,8 +165,8 @@ def test_accuracy_on_all_backgrounds(calibrated):
             assert key in saved
         und = cv2.imread(str(root / "calibration" / f"{bg_id}.png"))
         assert und.shape == (1080, 1920, 3)
-        again, _ = cal.detect_corners(cal.to_gray(und), BOARD)
-        assert cal.line_straightness(again, BOARD.squares - 1) <= 1.0, bg_id
+        again, _ = detect_corners(to_gray(und), BOARD)
+        assert line_straightness(again, BOARD.squares - 1) <= 1.0, bg_id
         # the stored pose reprojects onto the undistorted photo with K alone (render's contract)
         px, _ = cv2.projectPoints(
             BOARD.inner_corners(), np.array(saved["rvec"]), np.array(saved["tvec"]), np.array(saved["K"]), None

@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from core.errors import InputError
 from datagen.etr.treebank import read_treebank
 from pipeline.etr import run
+from tests.fixtures.pipeline_repo import stage_args
 from tests.fixtures.project import PARAMS, merged
 
 LAYOUTS = """<?xml version="1.0" encoding="UTF-8"?>
@@ -251,7 +252,9 @@ def test_stage_exits_with_the_message_and_no_traceback(tmp_path):
     work.mkdir()
     params = merged(PARAMS, params_for(source))  # the project's params.yaml, pointed at the treebank
     (work / "params.yaml").write_text(yaml.safe_dump(params))
-    proc = subprocess.run([sys.executable, "-m", "pipeline.etr"], cwd=work, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.etr", *stage_args("etr")], cwd=work, capture_output=True, text=True
+    )
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr
     assert re.search(

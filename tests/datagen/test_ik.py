@@ -11,9 +11,10 @@ import yaml
 
 from core.errors import InputError
 from core.noise import NoiseRanges, block_noise
-from datagen import robot as rb
+from datagen import ik as nico
 from pipeline import ik
 from pipeline.params.all_sections import load_all_params
+from tests.fixtures.pipeline_repo import stage_args
 from tests.fixtures.project import NOISE
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -29,24 +30,24 @@ def params() -> dict:
 
 
 @pytest.fixture(scope="module")
-def robot(params) -> rb.Robot:
-    return rb.Robot.from_params(params)
+def robot(params) -> nico.Robot:
+    return nico.Robot.from_params(params)
 
 
 @pytest.fixture(scope="module")
-def p(params) -> rb.IKParams:
-    return rb.IKParams.from_params(params)
+def p(params) -> nico.IKParams:
+    return nico.IKParams.from_params(params)
 
 
 @pytest.fixture(scope="module")
 def grid(robot, p) -> pd.DataFrame:
-    return rb.solve_grid(robot, p, progress=False)
+    return nico.solve_grid(robot, p, progress=False)
 
 
 def test_grid_schema(grid, robot):
     assert list(grid.columns) == ["x", "y", "z", "step", "q", "q_norm", "error_m", "reachable"]
     assert len(grid) == 512 * 4
-    assert set(grid["step"]) == set(rb.STEPS)
+    assert set(grid["step"]) == set(nico.STEPS)
     assert len(grid.drop_duplicates(["x", "y", "z", "step"])) == len(grid)
     assert all(len(q) == 6 for q in grid["q"]) and all(len(q) == 6 for q in grid["q_norm"])
 
@@ -55,7 +56,7 @@ def test_stored_angles_reach_the_targets(grid, robot, p):
     b = robot.board
     d = grid[grid["step"] == "D"]
     q = np.stack(d["q"].to_numpy())
-    targets = np.stack([rb.target_torso(b, c) for c in d[["x", "y", "z"]].to_numpy()])
+    targets = np.stack([nico.target_torso(b, c) for c in d[["x", "y", "z"]].to_numpy()])
     err = np.linalg.norm(robot.fk(q) - targets, axis=1)
     np.testing.assert_allclose(err, d["error_m"].to_numpy(), atol=1e-12)
     ok = d["reachable"].to_numpy()
@@ -79,13 +80,13 @@ def test_placement_reaches_the_levels_layouts_use(grid):
 def test_limits_respected_and_normalised(grid):
     q = np.stack(grid["q"].to_numpy())
     qn = np.stack(grid["q_norm"].to_numpy())
-    assert np.all(q >= rb.LOWER) and np.all(q <= rb.UPPER)
+    assert np.all(q >= nico.LOWER) and np.all(q <= nico.UPPER)
     assert np.all(qn >= 0) and np.all(qn <= 1)
-    np.testing.assert_allclose(qn, rb.normalise(q), atol=1e-12)
+    np.testing.assert_allclose(qn, nico.normalise(q), atol=1e-12)
 
 
 def test_consecutive_steps_are_continuous(grid):
-    q = {s: np.stack(grid.loc[grid["step"] == s, "q"].to_numpy()) for s in rb.STEPS}
+    q = {s: np.stack(grid.loc[grid["step"] == s, "q"].to_numpy()) for s in nico.STEPS}
     ok = grid.loc[grid["step"] == "D", "reachable"].to_numpy()
     for (a, b), bound in MAX_JUMP.items():
         jump = np.abs(q[b] - q[a])[ok].max()
@@ -102,7 +103,7 @@ def test_grasp_from_above(grid, robot):
 
 
 def test_same_params_same_table(grid, params):
-    again = rb.solve_grid(rb.Robot.from_params(params), rb.IKParams.from_params(params), progress=False)
+    again = nico.solve_grid(nico.Robot.from_params(params), nico.IKParams.from_params(params), progress=False)
     pd.testing.assert_frame_equal(grid, again)
 
 
@@ -116,7 +117,7 @@ def test_ik_params_validation(params):
         schema.check({**params["ik"], "hovers": {}}, "ik")
     bad = {**params, "ik": {**params["ik"], "rest": [0, 0, 0, 0, 0, 0.5]}}  # wrist_x limit is 0
     with pytest.raises(InputError, match="ik.rest: .* within the joint limits"):
-        rb.IKParams.from_params(bad)
+        nico.IKParams.from_params(bad)
 
 
 # ---- ik.target: actual -------------------------------------------------------------------------
@@ -154,7 +155,7 @@ def fixture_etr(n_layouts: int = 3, per_layout: int = 8) -> tuple[pd.DataFrame, 
 def test_actual_targets_use_the_render_noise(robot, params):
     samples, layouts = fixture_etr()
     ranges = NoiseRanges.from_params(params["render"]["noise"])
-    t = rb.actual_targets(samples, layouts, robot.board, params["seed"], ranges)
+    t = nico.actual_targets(samples, layouts, robot.board, params["seed"], ranges)
     assert list(t["sample_id"]) == list(samples["sample_id"])
     for s, row in zip(samples.itertuples(), t.itertuples()):
         n = int((layouts["layout_id"] == s.layout_id).sum())
@@ -170,20 +171,20 @@ def test_actual_target_errors_name_the_sample(robot, params):
     bad = samples.copy()
     bad.loc[3, "target_block_id"] = 5
     with pytest.raises(InputError, match=r"samples.parquet: sample 'L00001_bg03_v3': target block 5"):
-        rb.actual_targets(bad, layouts, robot.board, 1, NOISE)
+        nico.actual_targets(bad, layouts, robot.board, 1, NOISE)
     bad = samples.copy()
     bad.loc[0, "layout_id"] = 99
     with pytest.raises(InputError, match="layout 99"):
-        rb.actual_targets(bad, layouts, robot.board, 1, NOISE)
+        nico.actual_targets(bad, layouts, robot.board, 1, NOISE)
     with pytest.raises(InputError, match="missing"):
-        rb.actual_targets(samples.drop(columns="variant"), layouts, robot.board, 1, NOISE)
+        nico.actual_targets(samples.drop(columns="variant"), layouts, robot.board, 1, NOISE)
 
 
 def test_actual_labels(robot, p, grid, params, monkeypatch):
     samples, layouts = fixture_etr(per_layout=16)
     ranges = NoiseRanges.from_params(params["render"]["noise"])
-    t = rb.actual_targets(samples, layouts, robot.board, params["seed"], ranges)
-    one = rb.solve_actual(robot, rb.IKParams(**{**p.__dict__, "workers": 1}), t, grid, progress=False)
+    t = nico.actual_targets(samples, layouts, robot.board, params["seed"], ranges)
+    one = nico.solve_actual(robot, nico.IKParams(**{**p.__dict__, "workers": 1}), t, grid, progress=False)
     assert list(one.columns) == ["sample_id", "target_board", "step", "q", "q_norm", "error_m", "reachable"]
     assert len(one) == 4 * len(samples)
     d = one[one["step"] == "D"].reset_index(drop=True)
@@ -193,22 +194,23 @@ def test_actual_labels(robot, p, grid, params, monkeypatch):
     np.testing.assert_allclose(np.stack(d["target_board"].to_numpy()), want, atol=1e-12)
     assert d["reachable"].all()
     np.testing.assert_allclose(robot.fk_board(q), want, atol=1e-3)
-    assert np.all(q >= rb.LOWER) and np.all(q <= rb.UPPER)
+    assert np.all(q >= nico.LOWER) and np.all(q <= nico.UPPER)
     # a clean sample (variant 0) gets exactly its cell's grid labels
     g = grid.set_index(["x", "y", "z", "step"])
     for (sid, cell), v in zip(zip(t["sample_id"], t["cell"]), samples["variant"]):
         if v == 0:
-            for s in rb.STEPS:
+            for s in nico.STEPS:
                 row = one[(one["sample_id"] == sid) & (one["step"] == s)].iloc[0]
                 assert row["q"] == list(g.loc[(*cell, s), "q"])
     # several worker processes give the same table as one
-    monkeypatch.setattr(rb.targets, "CHUNK", 8)
-    two = rb.solve_actual(robot, rb.IKParams(**{**p.__dict__, "workers": 2}), t, grid, progress=False)
+    monkeypatch.setattr(nico.targets, "CHUNK", 8)
+    two = nico.solve_actual(robot, nico.IKParams(**{**p.__dict__, "workers": 2}), t, grid, progress=False)
     pd.testing.assert_frame_equal(one, two)
 
 
 def test_stage_end_to_end(tmp_path, monkeypatch):
-    """`python -m pipeline.ik`'s main() in a scratch directory with ik.target: actual."""
+    """`python -m pipeline.ik`'s main(), with dvc.yaml's arguments, in a scratch directory with
+    ik.target: actual."""
     params = load_all_params(ROOT / "params.yaml")
     params["ik"]["target"] = "actual"
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
@@ -217,7 +219,7 @@ def test_stage_end_to_end(tmp_path, monkeypatch):
     samples.to_parquet(tmp_path / "data/etr/samples.parquet")
     layouts.to_parquet(tmp_path / "data/etr/layouts.parquet")
     monkeypatch.chdir(tmp_path)
-    ik.main()
+    ik.main(stage_args("ik"))
     grid = pd.read_parquet("data/ik/grid.parquet")
     actual = pd.read_parquet("data/ik/actual.parquet")
     assert len(grid) == 2048 and len(actual) == 4 * len(samples)
@@ -229,7 +231,7 @@ def test_stage_end_to_end(tmp_path, monkeypatch):
     # back to grid: the stale per-sample table goes
     params["ik"]["target"] = "grid"
     Path("params.yaml").write_text(yaml.safe_dump(params))
-    ik.main()
+    ik.main(stage_args("ik"))
     assert not Path("data/ik/actual.parquet").exists()
     pd.testing.assert_frame_equal(pd.read_parquet("data/ik/grid.parquet"), grid)
 
@@ -237,7 +239,7 @@ def test_stage_end_to_end(tmp_path, monkeypatch):
 def test_render_shows_the_arm(robot, grid):
     """The off-screen picture differs between two arm poses (MuJoCo's EGL renderer really draws)."""
     g = grid[grid["step"] == "D"]
-    a = rb.render_arm(robot, np.array(g.iloc[0]["q"]), None, size=(120, 160))
-    b = rb.render_arm(robot, np.array(g.iloc[-1]["q"]), None, size=(120, 160))
+    a = nico.render_arm(robot, np.array(g.iloc[0]["q"]), None, size=(120, 160))
+    b = nico.render_arm(robot, np.array(g.iloc[-1]["q"]), None, size=(120, 160))
     assert a.shape == (120, 160, 3) and a.std() > 10
     assert np.abs(a.astype(int) - b.astype(int)).mean() > 0.5

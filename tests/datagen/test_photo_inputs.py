@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from core.errors import InputError
-from pipeline import backgrounds as stage
+from datagen.backgrounds import photos
 
 
 def _photo(path: Path, size: tuple[int, int] = (1920, 1080)) -> None:
@@ -29,7 +29,7 @@ def test_truncated_jpeg_is_an_error_naming_the_file(tmp_path, keep):
     data = (src / "a.jpg").read_bytes()
     (src / "a.jpg").write_bytes(data[: int(len(data) * keep)])
     with pytest.raises(InputError, match=r"a\.jpg: image: truncated or damaged"):
-        stage.import_photos(src, ["a"], tmp_path / "out")
+        photos.import_photos(src, ["a"], tmp_path / "out")
 
 
 def test_truncated_png_is_an_error_naming_the_file(tmp_path):
@@ -39,7 +39,7 @@ def test_truncated_png_is_an_error_naming_the_file(tmp_path):
     data = (src / "a.png").read_bytes()
     (src / "a.png").write_bytes(data[: int(len(data) * 0.95)])
     with pytest.raises(InputError, match=r"a\.png: image: truncated or damaged"):
-        stage.import_photos(src, ["a"], tmp_path / "out")
+        photos.import_photos(src, ["a"], tmp_path / "out")
 
 
 def test_photo_too_small_to_calibrate_says_so_by_size(tmp_path):
@@ -47,7 +47,7 @@ def test_photo_too_small_to_calibrate_says_so_by_size(tmp_path):
     src.mkdir()
     _photo(src / "a.png", (320, 180))
     with pytest.raises(InputError, match=r"a\.png: image size: 320 x 180 is too small to calibrate: need at least 640"):
-        stage.import_photos(src, ["a"], tmp_path / "out")
+        photos.import_photos(src, ["a"], tmp_path / "out")
 
 
 def test_nothing_written_until_every_photo_is_read(tmp_path):
@@ -58,7 +58,7 @@ def test_nothing_written_until_every_photo_is_read(tmp_path):
     out.mkdir()
     (out / "previous.png").write_bytes(b"kept")
     with pytest.raises(InputError, match=r"b\.png: image: cannot be read"):
-        stage.import_photos(src, ["a", "b"], out)
+        photos.import_photos(src, ["a", "b"], out)
     assert sorted(p.name for p in out.iterdir()) == ["previous.png"]  # neither removed nor half-written
 
 
@@ -68,12 +68,12 @@ def test_files_no_id_names_are_listed_in_the_log(tmp_path, caplog):
     _photo(src / "a.png", (640, 360))
     _photo(src / "bg99.png", (640, 360))
     (src / "notes.txt").write_text("x")
-    stage.log.propagate = True
+    photos.log.propagate = True
     try:
-        with caplog.at_level(logging.WARNING, logger=stage.log.name):
-            stage.import_photos(src, ["a"], out)
+        with caplog.at_level(logging.WARNING, logger=photos.log.name):
+            photos.import_photos(src, ["a"], out)
     finally:
-        stage.log.propagate = False
+        photos.log.propagate = False
     assert "2 files no id of backgrounds.ids names, not imported: bg99.png, notes.txt" in caplog.text
     assert sorted(p.name for p in out.iterdir() if p.is_file()) == ["a.png", "sources.json"]
 
@@ -88,4 +88,4 @@ def test_damaged_jpeg_is_an_error_naming_the_file(tmp_path):
     b[m : m + 64] = bytes(x ^ 0xFF for x in b[m : m + 64])  # 64 flipped bytes in the middle
     (src / "a.jpg").write_bytes(bytes(b))
     with pytest.raises(InputError, match=r"a\.jpg: image: truncated or damaged"):
-        stage.import_photos(src, ["a"], tmp_path / "out")
+        photos.import_photos(src, ["a"], tmp_path / "out")

@@ -16,34 +16,40 @@ from core import camera, renders
 from core.blocks import COLOUR_RGB, COLOURS
 from core.errors import InputError
 from core.noise import block_noise
-from datagen import render as ar
+from datagen import render as ar_render
+from datagen.render.geometry import block_transforms, local_vertices
+from datagen.render.labels import hull_of
+from datagen.render.specs import draw_appearance
+from tests.fixtures.pipeline_repo import stage_args
 from tests.fixtures.render import PARAMS, SEED, _project, fixture_camera, fixture_photo
 
-W, H = ar.OUTPUT_SIZE
+W, H = ar_render.OUTPUT_SIZE
+
+RENDER_ARGS = stage_args("render")  # the paths dvc.yaml passes (every background)
 
 
 @pytest.fixture(scope="module")
-def cfg() -> ar.RenderConfig:
-    return ar.RenderConfig.from_params(PARAMS)
+def cfg() -> ar_render.RenderConfig:
+    return ar_render.RenderConfig.from_params(PARAMS)
 
 
 @pytest.fixture(scope="module")
 def background(cfg):
     K, rvec, tvec = fixture_camera(cfg.board)
-    return fixture_photo(cfg.board, K, rvec, tvec), ar.Calibration(K, rvec, tvec, (1920, 1080))
+    return fixture_photo(cfg.board, K, rvec, tvec), ar_render.Calibration(K, rvec, tvec, (1920, 1080))
 
 
 @pytest.fixture
 def scene(cfg, background):
     """The process's renderer (renderers cannot coexist under pyrender's EGL) on the fixture."""
     photo, calib = background
-    r = ar.shared_renderer(cfg, SEED)
+    r = ar_render.shared_renderer(cfg, SEED)
     r.set_background(photo, calib.K, calib.rvec, calib.tvec)
     return r, photo, calib
 
 
 def B(i, shape, colour, x, y, z=0):
-    return ar.BlockSpec(i, shape, colour, x, y, z)
+    return ar_render.BlockSpec(i, shape, colour, x, y, z)
 
 
 # A layout with every colour, a stack, neighbours and pyramids.
@@ -91,11 +97,11 @@ def test_rendered_silhouette_matches_projected_hull(scene, cfg):
     """A lone clean block: its labelled pixels fill the projected convex hull of its corners."""
     r, _, _ = scene
     for shape in ("cube", "prism"):
-        spec = ar.SampleSpec(f"lone_{shape}", 0, 0, (B(0, shape, "red", 2, 5),))
+        spec = ar_render.SampleSpec(f"lone_{shape}", 0, 0, (B(0, shape, "red", 2, 5),))
         out = r.render(spec, keep_labels=True)
         mask = out.labels == 0
-        verts = ar.local_vertices(shape, cfg.board.block_size) + cfg.board.cell_centre(2, 5, 0)
-        hull = ar.hull_of(camera.project(r.K, r.T, verts))
+        verts = local_vertices(shape, cfg.board.block_size) + cfg.board.cell_centre(2, 5, 0)
+        hull = hull_of(camera.project(r.K, r.T, verts))
         m = cv2.moments(hull)
         hull_centroid = np.array([m["m10"], m["m01"]]) / m["m00"]
         rr, cc = np.nonzero(mask)
@@ -110,7 +116,7 @@ def test_rendered_silhouette_matches_projected_hull(scene, cfg):
 @pytest.mark.parametrize("variant", [0, 1, 2, 3])
 def test_boxes_inside_image_and_contain_projected_centres(scene, variant):
     r, _, _ = scene
-    out = r.render(ar.SampleSpec(f"L1_bgX_v{variant}", variant, 2, LAYOUT), keep_labels=True)
+    out = r.render(ar_render.SampleSpec(f"L1_bgX_v{variant}", variant, 2, LAYOUT), keep_labels=True)
     assert out.classes[2] == "pyramid_yellow" and out.block_ids == list(range(len(LAYOUT)))
     for i, (box, pres, vis) in enumerate(zip(out.boxes, out.present, out.visible)):
         assert pres == (box is not None) and 0.0 <= vis <= 1.0
@@ -134,7 +140,7 @@ def _chroma(bgr):
 def test_mean_colour_of_each_block_matches_its_class(scene):
     r, _, _ = scene
     for k in range(3):  # clean and noisy, different lights
-        out = r.render(ar.SampleSpec(f"L2_bgX_v{k}", k, 3, LAYOUT), keep_labels=True)
+        out = r.render(ar_render.SampleSpec(f"L2_bgX_v{k}", k, 3, LAYOUT), keep_labels=True)
         img = cv2.imdecode(np.frombuffer(out.image, np.uint8), cv2.IMREAD_COLOR)
         brightness = {}
         for i, b in enumerate(LAYOUT):
@@ -163,10 +169,10 @@ def test_clean_and_noisy_differ_only_by_the_noise(scene, cfg):
     """Same layout and background, same light: the photo is untouched outside the blocks (and
     their shadows); the blocks move exactly by core.noise's draws."""
     r, _, _ = scene
-    clean = ar.SampleSpec("L3_bgX_v0", 0, 0, LAYOUT)
-    noisy = ar.SampleSpec("L3_bgX_v2", 2, 0, LAYOUT)
-    app = ar.draw_appearance(SEED, clean.sample_id, len(LAYOUT), cfg)
-    app = ar.Appearance(**{**app.__dict__, "light_dir": np.array([0.0, 0.0, 1.0])})  # shadows below
+    clean = ar_render.SampleSpec("L3_bgX_v0", 0, 0, LAYOUT)
+    noisy = ar_render.SampleSpec("L3_bgX_v2", 2, 0, LAYOUT)
+    app = draw_appearance(SEED, clean.sample_id, len(LAYOUT), cfg)
+    app = ar_render.Appearance(**{**app.__dict__, "light_dir": np.array([0.0, 0.0, 1.0])})  # shadows below
     a = r.render(clean, app=app, keep_labels=True)
     b = r.render(noisy, app=app, keep_labels=True)
     assert (a.classes, a.block_ids, a.target_block_id) == (b.classes, b.block_ids, b.target_block_id)
@@ -176,8 +182,8 @@ def test_clean_and_noisy_differ_only_by_the_noise(scene, cfg):
     assert diff.any() and not (diff & ~near).any()
     # the noisy poses are the clean ones moved by the shared noise function
     nz = block_noise(SEED, noisy.sample_id, 2, len(LAYOUT), cfg.noise)
-    t0 = ar.block_transforms(cfg.board, LAYOUT, block_noise(SEED, clean.sample_id, 0, len(LAYOUT), cfg.noise))
-    t2 = ar.block_transforms(cfg.board, LAYOUT, nz)
+    t0 = block_transforms(cfg.board, LAYOUT, block_noise(SEED, clean.sample_id, 0, len(LAYOUT), cfg.noise))
+    t2 = block_transforms(cfg.board, LAYOUT, nz)
     np.testing.assert_allclose(t2[:, :3, 3] - t0[:, :3, 3], nz.displacement, atol=1e-3)  # + centroid pivot
     cubes = [i for i, blk in enumerate(LAYOUT) if blk.shape == "cube"]
     np.testing.assert_allclose(t2[cubes, :3, 3] - t0[cubes, :3, 3], nz.displacement[cubes], atol=1e-12)
@@ -187,12 +193,12 @@ def test_clean_and_noisy_differ_only_by_the_noise(scene, cfg):
 
 def test_block_behind_a_stack_and_outside_the_view_are_flagged(cfg):
     K, rvec, tvec = fixture_camera(cfg.board, f=3600.0, aim=(-0.015, 0.05))  # in line with column 3
-    r = ar.shared_renderer(cfg, SEED)
+    r = ar_render.shared_renderer(cfg, SEED)
     r.set_background(fixture_photo(cfg.board, K, rvec, tvec), K, rvec, tvec)
     stack = tuple(B(i, "cube", "gray", 3, 5, i) for i in range(4))
     layout = stack + (B(4, "cube", "red", 3, 4), B(5, "cube", "blue", 0, 0), B(6, "cube", "green", 5, 5))
     for v in (0, 1):
-        out = r.render(ar.SampleSpec(f"L4_bgX_v{v}", v, 4, layout), keep_labels=True)
+        out = r.render(ar_render.SampleSpec(f"L4_bgX_v{v}", v, 4, layout), keep_labels=True)
         # behind the stack (clean pose: the noise may move it into view); off the zoomed view
         for i in (4, 5) if v == 0 else (5,):
             assert out.present[i] is False and out.boxes[i] is None and out.visible[i] == 0.0
@@ -203,12 +209,12 @@ def test_block_behind_a_stack_and_outside_the_view_are_flagged(cfg):
 def test_rows_depend_only_on_seed_and_sample(scene, cfg):
     """Same sample on a fresh renderer, after other samples, in a pool of 2: same bytes."""
     r, photo, calib = scene
-    specs = [ar.SampleSpec(f"L5_bgX_v{v}", v, 1, LAYOUT[: 3 + v]) for v in range(4)]
+    specs = [ar_render.SampleSpec(f"L5_bgX_v{v}", v, 1, LAYOUT[: 3 + v]) for v in range(4)]
     first = [r.render(s).row() for s in specs]
-    again = list(ar.render_samples(cfg, SEED, photo, calib, specs[::-1], workers=1))[::-1]
-    pooled = list(ar.render_samples(cfg, SEED, photo, calib, specs, workers=2))
+    again = list(ar_render.render_samples(cfg, SEED, photo, calib, specs[::-1], workers=1))[::-1]
+    pooled = list(ar_render.render_samples(cfg, SEED, photo, calib, specs, workers=2))
     assert first == again == pooled
-    other = list(ar.render_samples(cfg, SEED + 1, photo, calib, specs[:1], workers=1))
+    other = list(ar_render.render_samples(cfg, SEED + 1, photo, calib, specs[:1], workers=1))
     assert other[0]["image"] != first[0]["image"]
 
 
@@ -226,9 +232,9 @@ def test_stage_subset_rows_equal_full_run_rows(tmp_path, monkeypatch, cfg):
     s = pd.read_parquet(sub / "data/etr/samples.parquet")
     s.iloc[:13].to_parquet(sub / "data/etr/samples.parquet")  # `subset: 13`
     monkeypatch.chdir(full)
-    render.main([])
+    render.main(RENDER_ARGS)
     monkeypatch.chdir(sub)
-    render.main([])
+    render.main(RENDER_ARGS)
     a = pq.read_table(full / "data/renders/bgA.parquet")
     assert a.schema.equals(renders.SCHEMA, check_metadata=False) and a.num_rows == 20
     assert a.column("sample_id").to_pylist() == [f"L{l:05d}_bgA_v{v}" for l in range(5) for v in range(4)]
@@ -242,7 +248,7 @@ def test_stage_subset_rows_equal_full_run_rows(tmp_path, monkeypatch, cfg):
         n_sub += len(part)
     assert n_sub == 13
     s[s.background_id == "bgA"].to_parquet(sub / "data/etr/samples.parquet")
-    render.main(["--background", "bgB"])
+    render.main([*RENDER_ARGS, "--background", "bgB"])
     assert pq.read_table(sub / "data/renders/bgB.parquet").num_rows == 0  # written, empty
     rows = pq.read_table(full / "data/renders/bgB.parquet").to_pylist()
     assert len(rows) == 20 and all(len(r["boxes"]) == len(r["block_ids"]) == len(r["present"]) for r in rows)
@@ -251,7 +257,7 @@ def test_stage_subset_rows_equal_full_run_rows(tmp_path, monkeypatch, cfg):
     assert not list((full / "data/renders").glob(".*tmp"))  # atomic: no temporaries left
     # the contact sheet: clean + noisy of a few backgrounds, rendered as the stage renders them
     monkeypatch.chdir(full)
-    render.main(["--sheet"])
+    render.main([*RENDER_ARGS, "--sheet", "reports/renders.png"])
     sheet = cv2.imread(str(full / "reports/renders.png"))
     assert sheet.shape == (2 * H, 3 * W, 3)
     first = cv2.imdecode(np.frombuffer(whole_a["L00004_bgA_v0"]["image"], np.uint8), cv2.IMREAD_COLOR)
@@ -269,19 +275,19 @@ def test_bad_inputs_name_file_item_and_reason(tmp_path, monkeypatch, cfg):
     bad.loc[3, "color"] = "purple"
     bad.to_parquet("data/etr/layouts.parquet")
     with pytest.raises(InputError, match=r"layouts.parquet: layout 0 block 3: unknown colour 'purple'"):
-        render.main(["--background", "bgA"])
+        render.main([*RENDER_ARGS, "--background", "bgA"])
     bad = lay.copy()
     bad.loc[0, "x"] = 8
     bad.to_parquet("data/etr/layouts.parquet")
     with pytest.raises(InputError, match=r"layout 0 block 0: cell \(8, .*outside"):
-        render.main(["--background", "bgA"])
+        render.main([*RENDER_ARGS, "--background", "bgA"])
     lay.to_parquet("data/etr/layouts.parquet")
     smp = pd.read_parquet("data/etr/samples.parquet")
     s2 = smp.copy()
     s2.loc[0, "target_block_id"] = 99
     s2.to_parquet("data/etr/samples.parquet")
     with pytest.raises(InputError, match=r"sample L00000_bgA_v0: target block 99"):
-        render.main(["--background", "bgA"])
+        render.main([*RENDER_ARGS, "--background", "bgA"])
     smp.to_parquet("data/etr/samples.parquet")
     c = json.loads(Path("data/calibration/bgB.json").read_text())
     c["image_size"] = [1280, 720]
@@ -289,19 +295,19 @@ def test_bad_inputs_name_file_item_and_reason(tmp_path, monkeypatch, cfg):
     with pytest.raises(
         InputError, match=r"bgB.json: image_size: \[1280, 720\] but the undistorted photo is 1920 x 1080"
     ):
-        render.main(["--background", "bgB"])
+        render.main([*RENDER_ARGS, "--background", "bgB"])
     Path("data/calibration/bgA.png").unlink()
     with pytest.raises(InputError, match=r"bgA.png: file: missing"):
-        render.main(["--background", "bgA"])
+        render.main([*RENDER_ARGS, "--background", "bgA"])
     assert not Path("data/renders/bgA.parquet").exists()
     with pytest.raises(InputError, match="not listed"):
-        render.main(["--background", "bg99"])
+        render.main([*RENDER_ARGS, "--background", "bg99"])
 
 
 def test_region_readback_gives_the_same_rows_as_whole_frame(scene):
     """The fast path (scissored draw, read back only the blocks' region) changes no byte."""
     r, _, _ = scene
-    specs = [ar.SampleSpec(f"L6_bgX_v{v}", v, 0, LAYOUT[v:]) for v in range(4)]
+    specs = [ar_render.SampleSpec(f"L6_bgX_v{v}", v, 0, LAYOUT[v:]) for v in range(4)]
     fast = [r.render(s).row() for s in specs]
     r.full_frame = True
     try:

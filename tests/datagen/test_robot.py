@@ -10,7 +10,7 @@ import pytest
 
 from core import nico_arm
 from core.board import Board
-from datagen import robot as rb
+from datagen import ik as nico
 from pipeline.params.all_sections import load_all_params
 
 
@@ -38,7 +38,7 @@ def manual_fk(q) -> np.ndarray:
         step[:3, :3] = rpy_matrix(j.rpy) @ axis_angle(j.axis, qi)
         step[:3, 3] = j.xyz
         T = T @ step
-    return (T @ np.append(rb.GRASP_POINT_IN_PALM, 1.0))[:3]
+    return (T @ np.append(nico.GRASP_POINT_IN_PALM, 1.0))[:3]
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +47,8 @@ def board() -> Board:
 
 
 @pytest.fixture(scope="module")
-def robot(board) -> rb.Robot:
-    return rb.Robot(board, rb.IKSettings.from_params(load_all_params()["ik"]["solver"]))
+def robot(board) -> nico.Robot:
+    return nico.Robot(board, nico.IKSettings.from_params(load_all_params()["ik"]["solver"]))
 
 
 def test_joint_frames_axes_limits_equal_spec(robot):
@@ -66,15 +66,15 @@ def test_joint_frames_axes_limits_equal_spec(robot):
         np.testing.assert_allclose(jnt.axis, j.axis, atol=1e-12)
         np.testing.assert_allclose(jnt.range, [j.lower, j.upper], atol=1e-9)
         assert jnt.limited[0] == 1
-    assert rb.JOINT_NAMES == nico_arm.JOINT_NAMES
+    assert nico.JOINT_NAMES == nico_arm.JOINT_NAMES
 
 
 def test_grasp_site_between_thumb_and_fingers(robot):
-    site = robot.model.site(rb.GRASP_SITE)
+    site = robot.model.site(nico.GRASP_SITE)
     assert robot.model.body(site.bodyid[0]).name == "left_palm"
-    np.testing.assert_allclose(site.pos, rb.GRASP_POINT_IN_PALM, atol=1e-9)
+    np.testing.assert_allclose(site.pos, nico.GRASP_POINT_IN_PALM, atol=1e-9)
     f = nico_arm.FINGER_BASES
-    g = np.array(rb.GRASP_POINT_IN_PALM)
+    g = np.array(nico.GRASP_POINT_IN_PALM)
     # beyond every finger base along the fingers (palm z) by 2-5 cm, between them sideways
     assert all(0.02 <= g[2] - base[2] <= 0.07 for base in f.values())
     assert min(b[0] for b in f.values()) < g[0] < max(b[0] for b in f.values())
@@ -84,13 +84,13 @@ def test_grasp_site_between_thumb_and_fingers(robot):
 @pytest.mark.parametrize("seed", range(5))
 def test_fk_matches_chained_spec_transforms(robot, seed):
     rng = np.random.default_rng(seed)
-    q = rb.LOWER + rng.random(6) * (rb.UPPER - rb.LOWER)
+    q = nico.LOWER + rng.random(6) * (nico.UPPER - nico.LOWER)
     np.testing.assert_allclose(robot.fk(q), manual_fk(q), atol=1e-9)
 
 
 def test_fk_batch_and_board_frame(robot, board):
     rng = np.random.default_rng(1)
-    q = rb.LOWER + rng.random((7, 6)) * (rb.UPPER - rb.LOWER)
+    q = nico.LOWER + rng.random((7, 6)) * (nico.UPPER - nico.LOWER)
     p = robot.fk(q)
     assert p.shape == (7, 3)
     np.testing.assert_allclose(p[3], robot.fk(q[3]))
@@ -118,10 +118,10 @@ def test_board_table_and_grid_sites(robot, board):
 
 
 def test_normalise_round_trip():
-    q = np.array([rb.LOWER, rb.UPPER, (rb.LOWER + rb.UPPER) / 2])
-    n = rb.normalise(q)
+    q = np.array([nico.LOWER, nico.UPPER, (nico.LOWER + nico.UPPER) / 2])
+    n = nico.normalise(q)
     np.testing.assert_allclose(n, [[0] * 6, [1] * 6, [0.5] * 6])
-    np.testing.assert_allclose(rb.denormalise(n), q)
+    np.testing.assert_allclose(nico.denormalise(n), q)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -130,7 +130,7 @@ def test_ik_reaches_a_reachable_point_within_limits(robot, board, seed):
     target = board.to_torso(board.cell_centre(*rng.integers(0, 8, 2), rng.integers(0, 5)) + rng.uniform(-0.01, 0.01, 3))
     res = robot.solve_ik(target, np.array(robot.settings.posture))
     assert res.error_m < 1e-4
-    assert np.all(res.q >= rb.LOWER) and np.all(res.q <= rb.UPPER)
+    assert np.all(res.q >= nico.LOWER) and np.all(res.q <= nico.UPPER)
     np.testing.assert_allclose(robot.fk(res.q), target, atol=1e-4)
     # the soft orientation: fingers roughly down (from above)
     assert robot.finger_axis(res.q)[2] < -0.7
@@ -140,17 +140,17 @@ def test_ik_unreachable_keeps_best_attempt_within_limits(robot):
     target = np.array([0.9, 0.9, 0.2])  # ~1 m from the shoulder, far beyond the arm's 0.45 m
     res = robot.solve_ik(target, np.zeros(6))
     assert res.error_m > 0.3
-    assert np.all(res.q >= rb.LOWER) and np.all(res.q <= rb.UPPER)
+    assert np.all(res.q >= nico.LOWER) and np.all(res.q <= nico.UPPER)
     assert res.error_m == pytest.approx(np.linalg.norm(robot.fk(res.q) - target))
 
 
 def test_settings_from_params():
-    s = rb.IKSettings.from_params(load_all_params()["ik"]["solver"])
+    s = nico.IKSettings.from_params(load_all_params()["ik"]["solver"])
     assert s.approach == (0.0, 0.0, -1.0)  # unknown keys: tests/core/test_params.py
 
 
 def test_a_robot_without_settings_does_forward_kinematics_only(board):
-    fk_only = rb.Robot(board)
+    fk_only = nico.Robot(board)
     assert fk_only.fk(np.zeros(6)).shape == (3,)
     with pytest.raises(ValueError, match="forward kinematics only"):
         fk_only.solve_ik(np.array([0.3, 0.1, 0.0]), np.zeros(6))
@@ -162,7 +162,7 @@ def test_pyrender_imports_after_the_robot():
     import sys
 
     r = subprocess.run(
-        [sys.executable, "-c", "import datagen.robot, datagen.render"],
+        [sys.executable, "-c", "import datagen.ik, datagen.render"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -17,7 +17,7 @@ import pytest
 from core import blocks, nico_arm
 from core.errors import InputError
 from core.shards import METADATA_KEY
-from pipeline import shards
+from datagen.shards.config import params_hash
 from tests.fixtures.project import NOISE
 from tests.fixtures.shards import (
     BGS,
@@ -146,9 +146,9 @@ def test_schema_metadata(built: tuple[dict[str, Path], dict[str, Any]]) -> None:
     assert md["joint_names"] == list(nico_arm.JOINT_NAMES)
     assert md["joint_lower"] == list(nico_arm.JOINT_LOWER) and md["joint_upper"] == list(nico_arm.JOINT_UPPER)
     assert md["image_size"] == [IMG_W, IMG_H]
-    assert md["params_hash"] == shards.params_hash(fixture_params()) == man["params_hash"]
+    assert md["params_hash"] == params_hash(fixture_params()) == man["params_hash"]
     assert md["split"] == "val"
-    assert shards.params_hash(fixture_params(row_group_size=5)) != md["params_hash"]
+    assert params_hash(fixture_params(row_group_size=5)) != md["params_hash"]
 
 
 def test_deterministic_and_order(built: tuple[dict[str, Path], dict[str, Any]], tmp_path: Path) -> None:

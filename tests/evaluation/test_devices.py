@@ -34,7 +34,7 @@ def test_evaluate_on_a_missing_cuda_device_is_one_line_before_any_work(monkeypat
     params["evaluate"]["device"] = "cuda:0"
     nowhere = tmp_path / "missing"  # no model, no shards: the device is refused first
     with pytest.raises(ParamsError) as e:
-        stage.run(params, shard_dir=nowhere, models_dir=nowhere, reports_dir=tmp_path / "reports", progress=False)
+        stage.run(params, nowhere, nowhere, nowhere, nowhere, nowhere, tmp_path / "reports", progress=False)
     assert str(e.value) == (
         "params.yaml: evaluate.device: 'cuda:0': no CUDA device on this machine "
         "(torch.cuda.is_available() is false); set auto or cpu"

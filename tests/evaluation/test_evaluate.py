@@ -17,7 +17,10 @@ import torch
 from core import blocks, nico_arm
 from core.board import Board
 from core.errors import InputError
-from evaluation.inference import Inference
+from evaluation.inference import Inference, run_inference
+from evaluation.inputs import block_cells, check_sentences, read_layout_cells, read_split_meta
+from evaluation.params import EvalParams
+from evaluation.results import compute_results, json_safe
 from model.checkpoint import load
 from pipeline import evaluate
 from tests.fixtures.cameras import look_at_calibration
@@ -138,10 +141,40 @@ def test_per_background_and_training_rows(built, tmp_path):
         "val": 6,
     }
     preds = pd.read_csv(tmp_path / "evaluate" / "predictions.csv")
-    assert preds["sample_id"].tolist() == evaluate.read_split_meta(built["shards"], "val")["sample_id"].tolist()[:6]
+    assert preds["sample_id"].tolist() == read_split_meta(built["shards"], "val")["sample_id"].tolist()[:6]
     val = pb[pb["split"] == "val"].iloc[0]
     assert val["mse"] == pytest.approx(preds["sq_error"].mean(), rel=1e-6)
     assert "Fitting and generalising" in (tmp_path / "index.html").read_text()
+
+
+def test_one_training_row_is_refused_in_one_line(built, tmp_path):
+    """The training rows go through the validation rows' code: fewer than 2 have no derangement."""
+    params = stage_params()
+    params["evaluate"] = {**EVAL, "train_samples": 1}
+    with pytest.raises(InputError, match=r"train: samples: 1 sample\(s\): the shuffled-sentence control needs >= 2"):
+        evaluate.run(
+            params,
+            shard_dir=built["shards"],
+            models_dir=built["models"],
+            etr_dir=built["etr"],
+            ik_dir=built["ik"],
+            calib_dir=built["calibration"],
+            reports_dir=tmp_path,
+            progress=False,
+        )
+
+
+def test_command_line_names_every_folder(monkeypatch, capsys):
+    """No folder has a default: each is a required option, passed to run() in its order."""
+    calls = []
+    monkeypatch.setattr(evaluate, "load_params", lambda *sections: {"sections": sections})
+    monkeypatch.setattr(evaluate, "run", lambda params, *folders: calls.append(folders))
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(["--shards", "s", "--models", "m"])
+    assert e.value.code == 2 and "--etr" in capsys.readouterr().err
+    argv = "--shards s --models m --etr e --ik i --calibration c --reports r".split()
+    evaluate.main(argv)
+    assert calls == [tuple(Path(name) for name in "smeicr")]
 
 
 def test_refuses_a_model_of_another_joint_normalisation(built, tmp_path):
@@ -161,19 +194,20 @@ def test_refuses_a_model_of_another_joint_normalisation(built, tmp_path):
 
 def test_shuffled_path_equals_forward(built):
     """The alt-sentence path (image features reused) gives the model's own joints for the same sentences."""
-    from model.data import ShardDataset, collate
+    from model.batch import collate
+    from model.data import ShardDataset
 
     model = load(built["models"])
     ds = ShardDataset(built["shards"], "val", input_size=model.config.input_size, tokenizer=model.tokenizer)
-    meta = evaluate.read_split_meta(built["shards"], "val")
-    ep = eval_params(batch_size=4, device="cpu", max_samples=0, train_samples=0)
-    inf = evaluate.run_inference(
+    meta = read_split_meta(built["shards"], "val")
+    settings = eval_params(batch_size=4, device="cpu", max_samples=0, train_samples=0)
+    inf = run_inference(
         model,
         ds,
         collate,
         meta["sentence"].tolist(),
         meta["sample_id"].tolist(),
-        ep,
+        settings,
         torch.device("cpu"),
         progress=False,
     )
@@ -188,8 +222,8 @@ def test_perfect_predictions(built):
 
     ds = ShardDataset(built["shards"], "val", input_size=(248, 136))
     items = list(ds)
-    meta = evaluate.read_split_meta(built["shards"], "val")
-    cells = evaluate.block_cells(meta, evaluate.read_layout_cells(built["etr"] / "layouts.parquet"), "layouts")
+    meta = read_split_meta(built["shards"], "val")
+    cells = block_cells(meta, read_layout_cells(built["etr"] / "layouts.parquet"), "layouts")
     true = np.stack(meta["joints_norm"].map(np.asarray)).astype(float)
     gts = [{"boxes": it["boxes"].numpy(), "labels": it["labels"].numpy()} for it in items]
     dets = [{"boxes": g["boxes"], "scores": np.linspace(0.9, 0.5, len(g["boxes"])), "labels": g["labels"]} for g in gts]
@@ -202,7 +236,7 @@ def test_perfect_predictions(built):
     def fake_fk(q):  # an arm that always reaches the labelled cell exactly
         return targets.copy()
 
-    res = evaluate.compute_results(
+    res = compute_results(
         inf,
         meta,
         cells,
@@ -223,24 +257,22 @@ def test_perfect_predictions(built):
     assert m["visuomotor"]["mse"] == 0.0 and m["controls"]["shuffled_sentence_mse"] == 0.0
     assert m["reach"]["success_rate"] == 1.0 and m["reach"]["wrong_object_rate"] == 0.0
     assert m["bias"]["pearson_r"] is None and "constant" in m["bias"]["note"]
-    safe = evaluate.json_safe(m)
+    safe = json_safe(m)
     json.dumps(safe, allow_nan=False)
 
 
 def test_bad_inputs(built, tmp_path):
     with pytest.raises(InputError, match="evaluate.device: 'gpu'"):  # the rest: tests/core/test_params.py
-        evaluate.EvalParams.from_params({"evaluate": {**EVAL, "device": "gpu"}})
+        EvalParams.from_params({"evaluate": {**EVAL, "device": "gpu"}})
     with pytest.raises(InputError, match="sample 'a' sentence"):
-        evaluate.check_sentences(["one two three four"], ["a"], 3, Path("val"))
+        check_sentences(["one two three four"], ["a"], 3, Path("val"))
     lay = pd.read_parquet(built["etr"] / "layouts.parquet")
     lay[lay["layout_id"] != 4].to_parquet(tmp_path / "layouts.parquet", index=False)
-    meta = evaluate.read_split_meta(built["shards"], "val")
+    meta = read_split_meta(built["shards"], "val")
     with pytest.raises(InputError, match="layout 4 block"):
-        evaluate.block_cells(
-            meta, evaluate.read_layout_cells(tmp_path / "layouts.parquet"), tmp_path / "layouts.parquet"
-        )
+        block_cells(meta, read_layout_cells(tmp_path / "layouts.parquet"), tmp_path / "layouts.parquet")
     with pytest.raises(InputError, match="missing"):
-        evaluate.read_layout_cells(tmp_path / "nope.parquet")
+        read_layout_cells(tmp_path / "nope.parquet")
 
 
 def test_predict_cli(built, tmp_path, capsys):
@@ -277,7 +309,7 @@ def test_predict_cli(built, tmp_path, capsys):
     model = load(built["models"])
     calib = json.loads((built["calibration"] / "bg12.json").read_text())
     board = Board.from_params(board_params())
-    from datagen.robot import Robot
+    from datagen.ik import Robot
 
     p = predict.predict(model, predict.load_image(img_path), rows[0]["sentence"], 0.0, calib, Robot(board).fk_board)
     assert p.joints_rad.shape == (6,) and np.all(p.joints_rad >= np.array(nico_arm.JOINT_LOWER) - 1e-9)

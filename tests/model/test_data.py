@@ -16,7 +16,8 @@ from core import blocks, joints, nico_arm
 from core import shards as shards_contract
 from core.errors import InputError
 from model import data
-from model.data import ShardDataset, collate
+from model.batch import collate
+from model.data import ShardDataset
 from model.vocab import PAD_ID, UNK_ID, Tokenizer
 from tests.fixtures.shards import IMG_H, IMG_W, fixture_params, make_inputs, read_split, run_stage
 

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from model.batch import collate
 from model.config import ModelConfig
-from model.data import ShardDataset, collate, sentences
+from model.data import ShardDataset, sentences
 from model.training import train
 from model.vocab import Tokenizer
 from tests.fixtures.evaluate import make_inputs
@@ -49,7 +50,7 @@ def recipe_config(vocab: int, **kw) -> ModelConfig:
         replay_batch=16,
         anchor_sizes=tuple(s * scale for s in (30, 53, 90, 100, 150)),
     )
-    return ModelConfig(**{**base, **kw})
+    return ModelConfig.from_dict({**base, **kw})
 
 
 def predict_joints(model: torch.nn.Module, batch: dict, tokens: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
@@ -69,7 +70,7 @@ def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path) -> None:
         dirs["shards"], "train", input_size=SIZE, tokenizer=tok, shuffle=True, seed=0, batch_size=2, rows=range(n)
     )
     cfg = recipe_config(len(tok))
-    tp = train_params(
+    settings = train_params(
         iterations=300,
         seed=0,
         batch_size=2,
@@ -84,7 +85,7 @@ def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path) -> None:
         log_every=20,
         workers=0,
     )
-    out = train(cfg, tok, ds, collate, tp, tmp_path / "models", tmp_path / "state", tmp_path / "live", "fixture")
+    out = train(cfg, tok, ds, collate, settings, tmp_path / "models", tmp_path / "state", tmp_path / "live", "fixture")
     curve = (tmp_path / "live" / "plots" / "metrics" / "train" / "loss" / "cls.tsv").read_text().splitlines()[1:]
     cls = [float(line.split("\t")[-1]) for line in curve]
     assert cls[-1] < 0.6 * cls[0], f"focal loss did not fall: {cls}"

@@ -5,7 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import metrics as M
+from model.metrics import (
+    box_iou,
+    cell_grid,
+    derangement,
+    evaluate_detections,
+    location_bias,
+    mse,
+    pearson,
+    reach_metrics,
+    reach_samples,
+    visuomotor_metrics,
+    voc_ap,
+)
 from tests.fixtures.project import BOARD
 
 GT = np.array([[0.0, 0.0, 10.0, 10.0]])
@@ -22,15 +34,15 @@ def one(boxes, scores, labels, gt_boxes=GT, gt_labels=(0,), num_classes=2, cells
     gt = [{"boxes": np.asarray(gt_boxes, float).reshape(-1, 4), "labels": np.asarray(gt_labels, int)}]
     if cells is not None:
         gt[0]["cells"] = np.asarray(cells)
-    return M.evaluate_detections(det, gt, num_classes)
+    return evaluate_detections(det, gt, num_classes)
 
 
 def test_voc_ap_all_point_interpolation():
     # recall/precision after each detection: hit, miss, hit on 2 GT -> envelope 1 on [0, .5], 2/3 on (.5, 1]
-    assert M.voc_ap(np.array([0.5, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3])) == pytest.approx(0.5 + 0.5 * 2 / 3)
-    assert M.voc_ap(np.array([]), np.array([])) == 0.0
+    assert voc_ap(np.array([0.5, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3])) == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert voc_ap(np.array([]), np.array([])) == 0.0
     # a dip in precision is filled by the envelope (all-point, not 11-point)
-    assert M.voc_ap(np.array([0.25, 0.25, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3, 0.8])) == pytest.approx(
+    assert voc_ap(np.array([0.25, 0.25, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3, 0.8])) == pytest.approx(
         0.25 + 0.75 * 0.8
     )
 
@@ -66,7 +78,7 @@ def test_wrong_class_is_a_miss():
 def test_iou_threshold_boundary(w, hit):
     # a box inside the GT covering w/10 of it has IoU w/10: 0.49 misses, 0.50 and 0.51 hit (IoU >= 0.5)
     box = [[0.0, 0.0, 10.0, w]]
-    assert M.box_iou(box, GT)[0, 0] == pytest.approx(w / 10)
+    assert box_iou(box, GT)[0, 0] == pytest.approx(w / 10)
     assert one(box, [0.9], [0]).map50 == (1.0 if hit else 0.0)
 
 
@@ -88,7 +100,7 @@ def test_several_classes_and_images():
             "labels": np.array([0, 1]),
         },
     ]
-    r = M.evaluate_detections(dets, gts, 3)
+    r = evaluate_detections(dets, gts, 3)
     # class 0 (3 GT), by score: 0.9 hit, 0.8 miss, 0.7 hit -> recall 1/3, 1/3, 2/3; precision 1, 1/2, 2/3
     assert r.classes[0].ap == pytest.approx(1 / 3 * 1 + 1 / 3 * 2 / 3)
     # class 1 (1 GT): 0.6 hit (IoU 0.9), 0.5 in image 2 miss -> AP 1
@@ -114,22 +126,22 @@ def test_per_cell_attribution():
             "labels": np.array([0, 0, 1]),
         }
     ]
-    r = M.evaluate_detections(dets, gts, 2)
+    r = evaluate_detections(dets, gts, 2)
     assert r.per_cell[(1, 2)]["map"] == 1.0 and r.per_cell[(1, 2)]["instances"] == 1
     assert r.per_cell[(3, 4)]["map"] == 0.0 and r.per_cell[(3, 4)]["detections"] == 1  # the wrong-class box
     assert r.unattributed_detections == 1
-    bias = M.location_bias(r.per_cell)
+    bias = location_bias(r.per_cell)
     assert bias.r is None and "only 2" in bias.reason
 
 
 def test_pearson_and_degenerate_cases():
     x, y = [1, 2, 3, 4, 5], [0.9, 0.7, 0.8, 0.4, 0.5]
-    c = M.pearson(x, y)
+    c = pearson(x, y)
     from scipy.stats import pearsonr
 
     ref = pearsonr(x, y)
     assert c.r == pytest.approx(ref.statistic) and c.p == pytest.approx(ref.pvalue) and c.reason is None
-    c = M.pearson([1, 2, 3], [0.5, 0.5, 0.5])
+    c = pearson([1, 2, 3], [0.5, 0.5, 0.5])
     assert c.r is None and c.p is None and "constant" in c.reason
     per_cell = {
         (0, 0): {"map": 1.0, "instances": 3},
@@ -137,7 +149,7 @@ def test_pearson_and_degenerate_cases():
         (2, 0): {"map": 1.0, "instances": 9},
         (3, 0): {"map": None, "instances": 0},
     }
-    c = M.location_bias(per_cell)
+    c = location_bias(per_cell)
     assert c.r is None and c.n == 3 and "constant" in c.reason
 
 
@@ -148,28 +160,28 @@ def test_visuomotor_metrics():
     pred[:, 0] += 0.1
     pred[2:, 1] -= 0.2
     names = [f"j{k}" for k in range(6)]
-    m = M.visuomotor_metrics(pred, true, lower, upper, names, n_blocks=[2, 2, 3, 3])
+    m = visuomotor_metrics(pred, true, lower, upper, names, n_blocks=[2, 2, 3, 3])
     assert m["mse"] == pytest.approx((4 * 0.01 + 2 * 0.04) / 24)
     assert m["mse_per_joint"]["j0"] == pytest.approx(0.01) and m["mse_per_joint"]["j1"] == pytest.approx(0.02)
     assert m["mae_deg"]["j0"] == pytest.approx(18.0) and m["mae_deg"]["j1"] == pytest.approx(18.0)
     assert m["rmse_deg"]["j1"] == pytest.approx(np.sqrt(0.5 * 36.0**2))
     assert m["mse_by_blocks"][2] == {"mse": pytest.approx(0.01 / 6), "samples": 2}
     assert m["mse_by_blocks"][3]["mse"] == pytest.approx((0.01 + 0.04) / 6)
-    assert M.mse(true[0], true) == 0.0
+    assert mse(true[0], true) == 0.0
 
 
 def test_derangement():
     rng = np.random.default_rng(0)
     for n in (2, 3, 10, 101):
-        p = M.derangement(n, rng)
+        p = derangement(n, rng)
         assert sorted(p) == list(range(n)) and not np.any(p == np.arange(n))
     with pytest.raises(ValueError):
-        M.derangement(1, rng)
+        derangement(1, rng)
 
 
 def test_reach_from_known_angles():
     """Grasp points from MuJoCo FK of known angles; targets and blocks placed around them."""
-    from datagen.robot import Robot
+    from datagen.ik import Robot
 
     board = BOARD
     robot = Robot(board)
@@ -186,11 +198,11 @@ def test_reach_from_known_angles():
         np.array([g[1] + 0.019 * ex * -1, g[1] + 0.020 * ex]),  # another block nearer than the target
         np.array([g[2] + 0.005 * ex]),
     ]
-    r = M.reach_samples(g, targets, blocks, [1, 1, 0], radius)
+    r = reach_samples(g, targets, blocks, [1, 1, 0], radius)
     np.testing.assert_allclose(r.distance_m, [0.010, 0.020, 0.005], atol=1e-12)
     assert r.success.tolist() == [True, False, True]
     assert r.wrong_object.tolist() == [False, True, False]
-    m = M.reach_metrics(r, same_class_counts=[1, 2, 1], radius_m=radius)
+    m = reach_metrics(r, same_class_counts=[1, 2, 1], radius_m=radius)
     assert m["success_rate"] == pytest.approx(2 / 3) and m["wrong_object_rate"] == pytest.approx(1 / 3)
     assert m["mean_distance_m"] == pytest.approx(0.035 / 3)
     assert m["by_same_class_blocks"][1] == {
@@ -201,9 +213,9 @@ def test_reach_from_known_angles():
     }
     assert m["by_same_class_blocks"][2]["wrong_object_rate"] == 1.0
     with pytest.raises(ValueError):
-        M.reach_samples(g[:1], targets[:1], [np.zeros((1, 3))], [3], radius)
+        reach_samples(g[:1], targets[:1], [np.zeros((1, 3))], [3], radius)
 
 
 def test_cell_grid_orientation():
-    g = M.cell_grid({(7, 0): 1.0, (0, 7): 2.0, (3, 3): None})
+    g = cell_grid({(7, 0): 1.0, (0, 7): 2.0, (3, 3): None})
     assert g[0, 7] == 1.0 and g[7, 0] == 2.0 and np.isnan(g[3, 3])

@@ -10,7 +10,8 @@ from core.blocks import CLASS_NAMES
 from core.errors import InputError
 from model.checkpoint import encode, load, save_model
 from model.config import ModelConfig, config_from_params
-from model.network import LossWeights, build_backbone, build_model
+from model.detector import build_backbone
+from model.network import LossWeights, build_model
 from model.vocab import Tokenizer
 from tests.fixtures.project import BOARD, PARAMS, merged, tiny_config
 
@@ -64,7 +65,7 @@ def test_output_shapes(backbone):
     assert len(detections) == 2
     for det in detections:
         assert det["boxes"].shape[1] == 4 and det["scores"].shape == det["labels"].shape
-        assert det["boxes"].shape[0] == det["scores"].shape[0] <= cfg.detections_per_img
+        assert det["boxes"].shape[0] == det["scores"].shape[0] <= cfg.detection.detections_per_img
     with torch.no_grad():
         detections, pred = model(images)  # detection only: no sentence, no joints
     assert pred is None and len(detections) == 2
@@ -166,7 +167,8 @@ def test_config_round_trip_and_errors():
         },
     )
     c = config_from_params(train, vocab_size=40, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
-    assert (c.backbone, c.input_size, c.loss_reg, c.vocab_size, c.fusion) == ("resnet50", (990, 540), 0.0, 40, "pooled")
+    got = (c.backbone, c.input_size, c.loss.reg, c.vocab_size, c.visuomotor.fusion)
+    assert got == ("resnet50", (990, 540), 0.0, 40, "pooled")
     assert c.class_names == CLASS_NAMES
     # The paper's 990 x 540 pyramid: padded to 992 x 544.
     assert c.level_shapes() == [(68, 124), (34, 62), (17, 31), (9, 16), (5, 8)]
@@ -231,7 +233,7 @@ def test_group_norm_everywhere_and_scaled_anchors():
         },
     )
     cfg = config_from_params(train, vocab_size=12, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])
-    assert cfg.anchor_sizes == pytest.approx(
+    assert cfg.anchors.sizes == pytest.approx(
         [30 * 496 / 990, 53 * 496 / 990, 90 * 496 / 990, 100 * 496 / 990, 150 * 496 / 990], abs=1e-3
     )
     model = build_model(cfg)

@@ -1,7 +1,7 @@
 """The `train` stage's loop: loss goes down, kill-and-rerun resumes exactly, DDP ranks agree.
 
 The loop runs on a small in-memory stand-in for ShardDataset (same item format, same
-set_epoch/skip/rank semantics) and the real `model.data.collate`. This file doubles as the
+set_epoch/skip/rank semantics) and the real `model.batch.collate`. This file doubles as the
 worker script the subprocess tests start (`python tests/model/test_train.py <args.json>`).
 """
 
@@ -27,9 +27,9 @@ if str(ROOT) not in sys.path:
 from core.errors import InputError  # noqa: E402
 from core.nico_arm import JOINT_LOWER, JOINT_NAMES  # noqa: E402
 from core.rng import rng_for  # noqa: E402
+from model.batch import collate  # noqa: E402
 from model.checkpoint import load  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
-from model.data import collate  # noqa: E402
 from model.network import build_model  # noqa: E402
 from model.training import Batches, TrainParams, build_tokenizer, init_distributed, to_device, train  # noqa: E402
 from model.vocab import Tokenizer  # noqa: E402
@@ -181,15 +181,15 @@ def test_training_reduces_the_loss_and_writes_models(tmp_path):
     n = 4
     tok = tokenizer_for(n)
     cfg = tiny_config(len(tok))
-    tp = tiny_params(iterations=16, checkpoint_every=8, plateau_every=100, lr=5e-4)
-    torch.manual_seed(int(rng_for(tp.seed, "train", "init").integers(2**31)))
+    settings = tiny_params(iterations=16, checkpoint_every=8, plateau_every=100, lr=5e-4)
+    torch.manual_seed(int(rng_for(settings.seed, "train", "init").integers(2**31)))
     before = fixed_loss(build_model(cfg), tok, n)  # the same initial weights train() starts from
     out = train(
         cfg,
         tok,
-        FakeShards(n, tok, seed=tp.seed),
+        FakeShards(n, tok, seed=settings.seed),
         collate,
-        tp,
+        settings,
         tmp_path / "models",
         tmp_path / "state",
         tmp_path / "live",
@@ -211,9 +211,9 @@ def test_training_reduces_the_loss_and_writes_models(tmp_path):
     again = train(
         cfg,
         tok,
-        FakeShards(n, tok, seed=tp.seed),
+        FakeShards(n, tok, seed=settings.seed),
         collate,
-        tp,
+        settings,
         tmp_path / "models2",
         tmp_path / "state",
         tmp_path / "live",
@@ -225,7 +225,7 @@ def test_training_reduces_the_loss_and_writes_models(tmp_path):
 def test_plateau_reduces_the_learning_rate(tmp_path):
     """lr 0 cannot improve the monitored loss: after patience + 1 checks the lr is cut."""
     tok = tokenizer_for(2)
-    tp = tiny_params(
+    settings = tiny_params(
         iterations=4, lr=1e-12, plateau_every=1, plateau_patience=2, plateau_factor=0.1, checkpoint_every=100
     )
     out = train(
@@ -233,7 +233,7 @@ def test_plateau_reduces_the_learning_rate(tmp_path):
         tok,
         FakeShards(1, tok, shuffle=False),
         collate,
-        tp,
+        settings,
         tmp_path / "m",
         tmp_path / "s",
         tmp_path / "l",
@@ -249,7 +249,7 @@ def test_warmup_then_cosine_decay(tmp_path):
     assert warmup_factor(0, 10) == pytest.approx(0.01) and warmup_factor(5, 10) == pytest.approx(0.505)
     assert warmup_factor(10, 10) == 1.0 and warmup_factor(3, 0) == 1.0
     tok = tokenizer_for(2)
-    tp = tiny_params(
+    settings = tiny_params(
         iterations=8,
         lr=1e-3,
         schedule="cosine",
@@ -264,7 +264,7 @@ def test_warmup_then_cosine_decay(tmp_path):
         tok,
         FakeShards(2, tok),
         collate,
-        tp,
+        settings,
         tmp_path / "m",
         tmp_path / "s",
         tmp_path / "l",
@@ -359,7 +359,7 @@ def test_stage_on_real_shards(tmp_path, monkeypatch):
 
     params["train"]["language"]["max_tokens"] = 2
     with pytest.raises(InputError, match="max_tokens"):
-        run(params, dirs["out"], tmp_path / "m2", tmp_path / "s2", tmp_path / "l2")
+        run(params, dirs["out"], tmp_path / "m2", tmp_path / "s2", tmp_path / "l2", dirs["ik"] / "grid.parquet")
 
 
 def _args_file(tmp_path: Path, **kw) -> Path:
@@ -445,9 +445,18 @@ def _worker(args_path: str) -> None:
     d = init_distributed()
     tok = tokenizer_for(args["n"])
     ds = FakeShards(args["n"], tok, seed=3)
-    tp = tiny_params(iterations=args["iterations"], checkpoint_every=args["checkpoint_every"])
+    settings = tiny_params(iterations=args["iterations"], checkpoint_every=args["checkpoint_every"])
     outcome = train(
-        tiny_config(len(tok)), tok, ds, collate, tp, out / "models", out / "state", out / "live", data_id="fake", dist=d
+        tiny_config(len(tok)),
+        tok,
+        ds,
+        collate,
+        settings,
+        out / "models",
+        out / "state",
+        out / "live",
+        data_id="fake",
+        dist=d,
     )
     if args["dump"]:
         torch.save(outcome.model.state_dict(), out / f"rank{d.rank}.pt")

@@ -1,6 +1,6 @@
 """Issue 20 in a throw-away copy of the project: DVC's hashes of the code folders a stage depends
 on ignore the bytecode Python writes beside them (.dvcignore), so importing the code calls no
-stage changed; and the `check_params` stage (the block below, as dvc.yaml holds it) stops `dvc repro`
+stage changed; and the `check_params` stage (dvc.yaml's, alone in the copy) stops `dvc repro`
 on a key no other stage reads."""
 
 from __future__ import annotations
@@ -16,27 +16,6 @@ import yaml
 from tests.fixtures.pipeline_repo import ROOT, dvc, env, run
 
 pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
-
-PARAMS_STAGE = """\
-check_params:
-  # every key of params.yaml checked after each edit of it; no stage depends on its output
-  cmd: python -m pipeline.check_params
-  deps:
-    - params.yaml
-    - pipeline/check_params.py
-    - pipeline/params
-    - core/blocks.py
-    - core/camera.py
-    - core/cli.py
-    - core/crop.py
-    - core/errors.py
-    - core/files.py
-    - core/log.py
-    - core/params.py
-    - model/config.py
-  outs:
-    - data/params/checked.json
-"""
 
 
 def code_folders() -> list[str]:
@@ -80,7 +59,8 @@ def test_bytecode_beside_the_code_changes_no_dvc_hash(tmp_path):
 def test_params_stage_stops_repro_on_a_key_no_stage_reads(tmp_path):
     rels = ["params.yaml", "pipeline", "core", "model/config.py", "model/__init__.py"]
     _copy(tmp_path, rels)
-    (tmp_path / "dvc.yaml").write_text("stages:\n" + "".join(f"  {line}\n" for line in PARAMS_STAGE.splitlines()))
+    stage = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["check_params"]
+    (tmp_path / "dvc.yaml").write_text(yaml.safe_dump({"stages": {"check_params": stage}}))
     out = dvc(tmp_path, "repro", "check_params")
     assert "checked every key of params.yaml" in out.stderr + out.stdout
     with open(tmp_path / "params.yaml", "a") as f:

@@ -2,7 +2,7 @@
 
 The cause of the differences once seen (7 of 15 photos, 2-62 pixels): pyrender keeps a scene's
 nodes in sets ordered by memory address, and both the draw order of meshes at equal distance and
-the order of the lights in the shader's sum followed it (datagen/scenery/ OrderedScene). The
+the order of the lights in the shader's sum followed it (datagen/backgrounds/ OrderedScene). The
 stage runs here are separate processes, so memory addresses differ between them as between two
 users' runs. The end-to-end check (two fresh clones' `dvc repro shards` on the CI subset) is
 marked slow, like the other DVC end-to-end tests."""
@@ -33,10 +33,12 @@ def tree_hashes(root: Path, *folders: str) -> dict[str, str]:
     return out
 
 
-def _stage(cwd: Path, *args: str) -> None:
-    from tests.fixtures.pipeline_repo import env
+def _stage(cwd: Path, stage: str) -> None:
+    """`python -m pipeline.<stage>` with dvc.yaml's arguments (a foreach stage: every id)."""
+    from tests.fixtures.pipeline_repo import env, stage_args
 
-    proc = subprocess.run([sys.executable, "-m", *args], cwd=cwd, env=env(), capture_output=True, text=True)
+    args = ["-m", f"pipeline.{stage}", *stage_args(stage)]
+    proc = subprocess.run([sys.executable, *args], cwd=cwd, env=env(), capture_output=True, text=True)
     assert proc.returncode == 0, f"{' '.join(args)} failed:\n{proc.stderr[-4000:]}"
 
 
@@ -44,7 +46,7 @@ def test_ordered_scene_draws_and_lights_in_insertion_order():
     import pyrender
     import trimesh
 
-    from datagen.scenery import OrderedScene
+    from datagen.backgrounds import OrderedScene
 
     scene = OrderedScene(ambient_light=[0.1, 0.1, 0.1])
     box = pyrender.Mesh.from_trimesh(trimesh.creation.box((0.1, 0.1, 0.1)))
@@ -85,7 +87,7 @@ def test_backgrounds_rerun_writes_identical_bytes(tmp_path):
         root = tmp_path / run
         root.mkdir()
         (root / "params.yaml").write_text(yaml.safe_dump(params))
-        _stage(root, "pipeline.backgrounds")
+        _stage(root, "backgrounds")
         hashes.append(tree_hashes(root, "data/backgrounds"))
     assert len(hashes[0]) >= 7  # 2 photos + truth, 1 view + truth, views.json, manifest, sources
     assert hashes[0] == hashes[1]
@@ -93,16 +95,16 @@ def test_backgrounds_rerun_writes_identical_bytes(tmp_path):
 
 def test_render_rerun_writes_identical_bytes(tmp_path):
     """Two runs of `render` (separate processes, two workers each) on the same inputs."""
-    from datagen import render as ar
+    from datagen import render as ar_render
     from tests.fixtures.render import _project
 
-    cfg = ar.RenderConfig.from_params(PARAMS)
+    cfg = ar_render.RenderConfig.from_params(PARAMS)
     hashes = []
     for run in ("a", "b"):
         root = tmp_path / run
         root.mkdir()
         _project(root, cfg, n_layouts=3, workers=2)
-        _stage(root, "pipeline.render")
+        _stage(root, "render")
         hashes.append(tree_hashes(root, "data/renders"))
     assert sorted(hashes[0]) == ["data/renders/bgA.parquet", "data/renders/bgB.parquet"]
     assert hashes[0] == hashes[1]

@@ -14,9 +14,10 @@ import pytest
 
 from core.board import Board
 from core.errors import InputError, quote
-from datagen import calibration as cal
+from datagen.backgrounds.photos import import_photos
+from datagen.calibration import Intrinsics
+from datagen.calibration.photos import calibrate_background
 from datagen.etr.treebank import read_treebank
-from pipeline import backgrounds, calibrate
 from pipeline.etr import run as etr_run
 from pipeline.params.all_sections import load_all_params
 from tests.fixtures.treebank import COMMANDS, write_tree
@@ -68,7 +69,7 @@ def test_backgrounds_record_where_each_photo_came_from(tmp_path):
     src.mkdir(parents=True)
     for name in ("a.png", "b.jpg"):
         cv2.imwrite(str(src / name), np.full((1080, 1920, 3), 128, np.uint8))
-    backgrounds.import_photos(src, ["a", "b"], out)
+    import_photos(src, ["a", "b"], out)
     assert json.loads((out / "sources.json").read_text()) == {"a": str(src / "a.png"), "b": str(src / "b.jpg")}
 
 
@@ -79,11 +80,11 @@ def test_photo_without_a_board_names_the_users_file(tmp_path, monkeypatch):
     cv2.imwrite(str(bg / "bg03.png"), np.full((1080, 1920, 3), 200, np.uint8))  # no board in it
     board = Board.from_params(PARAMS["backgrounds"]["board"])
     K = np.array([[1400.0, 0, 960], [0, 1400, 540], [0, 0, 1]])
-    intr = cal.Intrinsics(K, np.zeros(5), float("nan"), [], {}, [])
+    intr = Intrinsics(K, np.zeros(5), float("nan"), [], {}, [])
     with pytest.raises(InputError) as e:  # synthetic (no sources.json): the copy is the photo
-        calibrate.calibrate_one("bg03", intr, board, PARAMS["calibrate"])
+        calibrate_background("bg03", intr, board, PARAMS["calibrate"], bg, Path("data/calibration"))
     assert e.value.file == "data/backgrounds/bg03.png" and "not found" in e.value.reason
     (bg / "sources.json").write_text(json.dumps({"bg03": "inputs/photos/bg03.jpg"}))
     with pytest.raises(InputError) as e:
-        calibrate.calibrate_one("bg03", intr, board, PARAMS["calibrate"])
+        calibrate_background("bg03", intr, board, PARAMS["calibrate"], bg, Path("data/calibration"))
     assert str(e.value).startswith("inputs/photos/bg03.jpg (copied to data/backgrounds/bg03.png): checkerboard")

@@ -44,7 +44,7 @@ def test_closure_follows_imports_inside_functions_and_from_package_imports():
     assert {"model/checkpoint.py", "model/network.py", "core/blocks.py"} <= closure
     assert "model/__init__.py" not in closure  # a docstring-only package file changes nothing
     ik = {f.relative_to(ROOT).as_posix() for f in import_closure("pipeline.ik")}
-    assert {"datagen/robot/__init__.py", "datagen/robot/arm.py", "datagen/robot/mjcf.py"} <= ik
+    assert {"datagen/ik/__init__.py", "datagen/ik/arm.py", "datagen/ik/mjcf.py"} <= ik
 
 
 @pytest.mark.parametrize(

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from core.crop import board_crop
-from model.data import ShardDataset, collate, decode_image
+from model.batch import collate
+from model.data import ShardDataset, decode_image
 from model.network import build_model
 from model.predict import predict, scaled_camera
 from model.vocab import Tokenizer

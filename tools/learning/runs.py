@@ -13,6 +13,7 @@ from typing import Any
 from core.errors import InputError
 from core.files import write_json
 from core.log import Stopwatch, get_logger
+from core.workspace import stage_paths
 from tools.learning.recipes import RECIPES, apply_overrides
 
 TOOL = "learning"
@@ -110,10 +111,12 @@ def run_recipe(name: str, base: Mapping[str, Any]) -> Path:
     shutil.rmtree(work, ignore_errors=True)
     models, state, live, reports = work / "models", work / "state", work / "live", work / "reports"
     t = Stopwatch()
-    out = train.run(params, models_dir=models, state_dir=state, live_dir=live)
+    inputs = stage_paths("train")  # the workspace's data, as dvc.yaml gives it to the stages
+    out = train.run(params, inputs["shards"], models, state, live, inputs["ik_grid"])
     train_s = t.seconds
     t = Stopwatch()
-    evaluate.run(params, models_dir=models, reports_dir=reports)
+    inputs = stage_paths("evaluate")
+    evaluate.run(params, inputs["shards"], models, inputs["etr"], inputs["ik"], inputs["calibration"], reports)
     eval_s = t.seconds
     get_logger(TOOL).info("%s: %d iterations in %.0f s, evaluated in %.0f s", name, out.step, train_s, eval_s)
     return record(name, what, overrides, params, models, live, reports, train_s, eval_s)

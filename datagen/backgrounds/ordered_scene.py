@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import MutableSet
 from typing import Any
 
-from datagen.scenery.gl import pyrender
+from datagen.backgrounds.gl import pyrender
 
 
 class _InsertionOrderedSet(MutableSet):

@@ -13,7 +13,7 @@ import numpy as np
 
 from core import joints
 from core.board import Board
-from datagen.robot.mjcf import FINGER_AXIS_IN_PALM, GRASP_SITE, JOINT_NAMES, LOWER, UPPER, load_model
+from datagen.ik.mjcf import FINGER_AXIS_IN_PALM, GRASP_SITE, JOINT_NAMES, LOWER, UPPER, load_model
 
 
 def normalise(q: np.ndarray) -> np.ndarray:

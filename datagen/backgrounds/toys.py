@@ -6,11 +6,11 @@ import numpy as np
 import trimesh
 
 from core.board import Board
-from datagen.scenery.cameras import CameraModel
-from datagen.scenery.clutter import _far_from_sheet
-from datagen.scenery.gl import pyrender
-from datagen.scenery.meshes import trimesh_node
-from datagen.scenery.textures import _hsv
+from datagen.backgrounds.cameras import CameraModel
+from datagen.backgrounds.clutter import _far_from_sheet
+from datagen.backgrounds.gl import pyrender
+from datagen.backgrounds.meshes import trimesh_node
+from datagen.backgrounds.textures import _hsv
 
 TOY_KINDS = ("ball", "ring", "can", "capsule", "duck")
 

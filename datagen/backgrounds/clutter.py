@@ -7,9 +7,9 @@ import numpy as np
 import trimesh
 
 from core.board import Board
-from datagen.scenery.gl import pyrender
-from datagen.scenery.meshes import BoxBatch, trimesh_node
-from datagen.scenery.textures import _hsv
+from datagen.backgrounds.gl import pyrender
+from datagen.backgrounds.meshes import BoxBatch, trimesh_node
+from datagen.backgrounds.textures import _hsv
 
 
 def _add_furniture(

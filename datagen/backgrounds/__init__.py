@@ -1,6 +1,7 @@
-"""Procedural, photo-like lab scenes for the synthetic backgrounds (stage `backgrounds`): a
+"""The backgrounds stage's library: procedural, photo-like lab scenes for the synthetic photos (a
 checkerboard sheet on a table, a cluttered room, varied lights, optional distractor toys, camera
-placement, and a real camera's flaws (lens distortion, blur, vignetting, sensor noise).
+placement, and a real camera's flaws: lens distortion, blur, vignetting, sensor noise;
+`synthetic.synthesize`), and the import of real photos (`photos.import_photos`).
 
 World frame = NICO's torso frame (x forward, y left, z up, metres); the board sits where
 `Board.board_to_torso()` puts it, so the table top is the plane z = origin_in_torso[2].
@@ -15,9 +16,8 @@ pixel of the photo (cv2.projectPoints(board point, rvec, tvec, K, dist) lands on
 
 from __future__ import annotations
 
-from datagen.scenery import gl  # noqa: F401  (first: sets PYOPENGL_PLATFORM before pyrender loads)
-from datagen.scenery.backgrounds import render_background, render_view, rng_for_scene, truth_record
-from datagen.scenery.cameras import (
+from datagen.backgrounds import gl  # noqa: F401  (first: sets PYOPENGL_PLATFORM before pyrender loads)
+from datagen.backgrounds.cameras import (
     CameraModel,
     board_centre_world,
     board_in_view,
@@ -29,26 +29,15 @@ from datagen.scenery.cameras import (
     validation_camera,
     view_camera,
 )
-from datagen.scenery.meshes import BoxBatch, board_mesh, quad_mesh, srgb_to_linear, trimesh_node
-from datagen.scenery.ordered_scene import OrderedScene
-from datagen.scenery.renderer import PhotoRenderer, Sensor
-from datagen.scenery.scene import SceneSpec, build_scene
-from datagen.scenery.textures import (
-    TABLE_KINDS,
-    cloth_texture,
-    fbm,
-    floor_texture,
-    laminate_texture,
-    linoleum_texture,
-    melamine_texture,
-    table_texture,
-    wall_texture,
-    wood_texture,
-)
-from datagen.scenery.toys import TOY_KINDS, toy_mesh
+from datagen.backgrounds.ordered_scene import OrderedScene
+from datagen.backgrounds.renderer import PhotoRenderer, Sensor
+from datagen.backgrounds.scene import SceneSpec, build_scene
+from datagen.backgrounds.shots import render_background, render_view, rng_for_scene, truth_record
+from datagen.backgrounds.textures import TABLE_KINDS, table_texture
+from datagen.backgrounds.toys import TOY_KINDS, toy_mesh
 
 __all__ = [
-    "OrderedScene",
+    # cameras
     "CameraModel",
     "board_centre_world",
     "board_in_view",
@@ -59,27 +48,17 @@ __all__ = [
     "training_camera",
     "validation_camera",
     "view_camera",
-    "TABLE_KINDS",
-    "cloth_texture",
-    "fbm",
-    "floor_texture",
-    "laminate_texture",
-    "linoleum_texture",
-    "melamine_texture",
-    "table_texture",
-    "wall_texture",
-    "wood_texture",
-    "BoxBatch",
-    "board_mesh",
-    "quad_mesh",
-    "srgb_to_linear",
-    "trimesh_node",
-    "TOY_KINDS",
-    "toy_mesh",
+    # scenes and their rendering
+    "OrderedScene",
     "SceneSpec",
     "build_scene",
     "PhotoRenderer",
     "Sensor",
+    "TABLE_KINDS",
+    "table_texture",
+    "TOY_KINDS",
+    "toy_mesh",
+    # one photo or calibration view with its ground truth
     "render_background",
     "render_view",
     "rng_for_scene",

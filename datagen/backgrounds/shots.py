@@ -8,7 +8,7 @@ import numpy as np
 
 from core.board import Board
 from core.rng import rng_for
-from datagen.scenery.cameras import (
+from datagen.backgrounds.cameras import (
     CameraModel,
     board_to_camera,
     sheet_outline,
@@ -16,9 +16,9 @@ from datagen.scenery.cameras import (
     validation_camera,
     view_camera,
 )
-from datagen.scenery.renderer import PhotoRenderer, Sensor
-from datagen.scenery.scene import SceneSpec, build_scene
-from datagen.scenery.textures import TABLE_KINDS
+from datagen.backgrounds.renderer import PhotoRenderer, Sensor
+from datagen.backgrounds.scene import SceneSpec, build_scene
+from datagen.backgrounds.textures import TABLE_KINDS
 
 
 def render_background(

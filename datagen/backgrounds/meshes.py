@@ -11,7 +11,7 @@ import numpy.typing as npt
 import trimesh
 
 from core.board import Board
-from datagen.scenery.gl import pyrender
+from datagen.backgrounds.gl import pyrender
 
 
 def srgb_to_linear(rgb: Any) -> np.ndarray:

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 
 from core.camera import CV_TO_GL
-from datagen.scenery.cameras import CameraModel
-from datagen.scenery.gl import pyrender
+from datagen.backgrounds.cameras import CameraModel
+from datagen.backgrounds.gl import pyrender
 
 
 @dataclass(frozen=True)

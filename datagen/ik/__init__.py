@@ -14,10 +14,10 @@ API used by `ik` and `evaluate` (grasp sequence, per-sample targets and the ik r
     normalise(q) / denormalise(q_norm): joint angles <-> [0, 1] by the joint limits
 """
 
-from datagen.robot import egl  # noqa: F401  (first: MuJoCo's EGL backend before `import mujoco`)
-from datagen.robot.arm import IKResult, IKSettings, Robot, denormalise, normalise
-from datagen.robot.grasp import STEPS, IKParams, solve_grid, target_torso  # noqa: I001  (after the arm)
-from datagen.robot.mjcf import (
+from datagen.ik import egl  # noqa: F401  (first: MuJoCo's EGL backend before `import mujoco`)
+from datagen.ik.arm import IKResult, IKSettings, Robot, denormalise, normalise
+from datagen.ik.grasp import STEPS, IKParams, solve_grid, target_torso  # noqa: I001  (after the arm)
+from datagen.ik.mjcf import (
     FINGER_AXIS_IN_PALM,
     GRASP_POINT_IN_PALM,
     GRASP_SITE,
@@ -27,9 +27,9 @@ from datagen.robot.mjcf import (
     build_mjcf,
     load_model,
 )
-from datagen.robot.report import plot_report, render_arm, summarise
-from datagen.robot.targets import actual_targets, solve_actual
-from datagen.robot.view import renderer
+from datagen.ik.report import plot_report, render_arm, summarise
+from datagen.ik.targets import actual_targets, solve_actual
+from datagen.ik.view import renderer
 
 __all__ = [
     "FINGER_AXIS_IN_PALM",

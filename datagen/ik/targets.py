@@ -13,9 +13,9 @@ from tqdm import tqdm
 from core.board import Board
 from core.errors import InputError
 from core.noise import NoiseRanges, block_noise
-from core.tables import LAYOUTS_FILE, SAMPLES_FILE, check_layouts, require_columns
-from datagen import robot as rb
-from datagen.robot.grasp import STEPS, IKParams, _rows, solve_approach, solve_prepare, target_torso
+from core.tables import LAYOUTS_NAME, SAMPLES_NAME, check_layouts, require_columns
+from datagen.ik.arm import IKResult, IKSettings, Robot
+from datagen.ik.grasp import STEPS, IKParams, _rows, solve_approach, solve_prepare, target_torso
 
 CHUNK = 64  # targets per task handed to a worker process
 
@@ -26,8 +26,8 @@ def actual_targets(
     board: Board,
     seed: int,
     ranges: NoiseRanges,
-    samples_path: Path = SAMPLES_FILE,
-    layouts_path: Path = LAYOUTS_FILE,
+    samples_path: Path = Path(SAMPLES_NAME),
+    layouts_path: Path = Path(LAYOUTS_NAME),
 ) -> pd.DataFrame:
     """sample_id, cell (x, y, z) and displacement (board frame, m) of every sample's target block,
     from the same noise draw as `render` (core.noise.block_noise)."""
@@ -50,11 +50,11 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(
-    board: Board, settings: rb.IKSettings | None, p: IKParams, step_a_q: list[float], step_a_err: float
+    board: Board, settings: IKSettings | None, p: IKParams, step_a_q: list[float], step_a_err: float
 ) -> None:
-    _WORKER["robot"] = rb.Robot(board, settings)
+    _WORKER["robot"] = Robot(board, settings)
     _WORKER["p"] = p
-    _WORKER["a"] = rb.IKResult(np.array(step_a_q), step_a_err, 0)
+    _WORKER["a"] = IKResult(np.array(step_a_q), step_a_err, 0)
 
 
 def _solve_chunk(targets: list[list[float]]) -> list[list[tuple[list[float], float]]]:
@@ -63,7 +63,7 @@ def _solve_chunk(targets: list[list[float]]) -> list[list[tuple[list[float], flo
 
 
 def solve_actual(
-    robot: rb.Robot, p: IKParams, targets: pd.DataFrame, grid: pd.DataFrame, progress: bool = True
+    robot: Robot, p: IKParams, targets: pd.DataFrame, grid: pd.DataFrame, progress: bool = True
 ) -> pd.DataFrame:
     """Rows of actual.parquet: A-D per sample towards its noisy target. Targets without noise
     (variant 0) are the grid's cell centres and reuse the grid's rows (the same computation);
@@ -72,10 +72,10 @@ def solve_actual(
     step_a = solve_prepare(robot, p)
     tgt = [target_torso(b, c, d) for c, d in zip(targets["cell"], targets["displacement"])]
     grid_d = {(int(r.x), int(r.y), int(r.z), r.step): r for r in grid.itertuples(index=False)}
-    solved: dict[bytes, list[rb.IKResult]] = {}
+    solved: dict[bytes, list[IKResult]] = {}
     for c in set(targets["cell"]):
         solved[target_torso(b, c).tobytes()] = [
-            rb.IKResult(np.array(grid_d[(*c, s)].q), float(grid_d[(*c, s)].error_m), 0) for s in STEPS[1:]
+            IKResult(np.array(grid_d[(*c, s)].q), float(grid_d[(*c, s)].error_m), 0) for s in STEPS[1:]
         ]
     todo = list({t.tobytes(): t for t in tgt if t.tobytes() not in solved}.values())
     chunks = [todo[i : i + CHUNK] for i in range(0, len(todo), CHUNK)]
@@ -96,7 +96,7 @@ def solve_actual(
     bar.close()
     for ch, res in zip(chunks, results):
         for t, r in zip(ch, res):
-            solved[t.tobytes()] = [rb.IKResult(np.array(q), e, 0) for q, e in r]
+            solved[t.tobytes()] = [IKResult(np.array(q), e, 0) for q, e in r]
     rows: list[dict[str, Any]] = []
     for sid, t in zip(targets["sample_id"], tgt):
         tb = (np.linalg.inv(b.board_to_torso()) @ np.append(t, 1.0))[:3].tolist()

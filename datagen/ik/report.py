@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from datagen import robot as rb
-from datagen.robot.grasp import STEPS, target_torso
+from datagen.ik.arm import Robot
+from datagen.ik.grasp import STEPS, target_torso
+from datagen.ik.view import renderer
 
 
 def summarise(grid: pd.DataFrame, levels: int) -> dict[str, Any]:
@@ -33,7 +34,7 @@ def summarise(grid: pd.DataFrame, levels: int) -> dict[str, Any]:
 
 
 def render_arm(
-    robot: rb.Robot,
+    robot: Robot,
     q: np.ndarray,
     target: np.ndarray | None,
     size: tuple[int, int] = (360, 480),
@@ -43,7 +44,7 @@ def render_arm(
     show_grid: bool = False,
 ) -> np.ndarray:
     """MuJoCo's off-screen rendering (EGL) of the arm at q, with the target block at `target`."""
-    import mujoco  # after datagen.robot, which prepares MuJoCo's EGL backend
+    import mujoco  # after datagen.ik, which prepares MuJoCo's EGL backend
 
     m = robot.model
     d = mujoco.MjData(m)
@@ -58,12 +59,12 @@ def render_arm(
     cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
     opt = mujoco.MjvOption()
     opt.sitegroup[3] = int(show_grid)
-    with rb.renderer(m, size[0], size[1]) as r:
+    with renderer(m, size[0], size[1]) as r:
         r.update_scene(d, cam, opt)
         return r.render().copy()
 
 
-def plot_report(robot: rb.Robot, grid: pd.DataFrame, path: Path) -> None:
+def plot_report(robot: Robot, grid: pd.DataFrame, path: Path) -> None:
     """reports/ik.png: the four steps for one cell, step D for a few cells, reachability per level."""
     import matplotlib
 

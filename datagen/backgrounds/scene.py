@@ -10,13 +10,13 @@ import numpy as np
 
 from core.board import Board
 from core.camera import CV_TO_GL
-from datagen.scenery.cameras import CameraModel, _unit, board_centre_world, look_at
-from datagen.scenery.clutter import _add_furniture, _add_table_clutter
-from datagen.scenery.gl import pyrender
-from datagen.scenery.meshes import BoxBatch, _material, board_mesh, quad_mesh
-from datagen.scenery.ordered_scene import OrderedScene
-from datagen.scenery.textures import _hsv, _lerp, floor_texture, table_texture, wall_texture
-from datagen.scenery.toys import _add_toys
+from datagen.backgrounds.cameras import CameraModel, _unit, board_centre_world, look_at
+from datagen.backgrounds.clutter import _add_furniture, _add_table_clutter
+from datagen.backgrounds.gl import pyrender
+from datagen.backgrounds.meshes import BoxBatch, _material, board_mesh, quad_mesh
+from datagen.backgrounds.ordered_scene import OrderedScene
+from datagen.backgrounds.textures import _hsv, _lerp, floor_texture, table_texture, wall_texture
+from datagen.backgrounds.toys import _add_toys
 
 
 @dataclass

@@ -12,14 +12,15 @@ from tqdm import tqdm
 
 from core.board import Board
 from core.params import ParamsError
-from datagen import robot as rb
+from datagen.ik.arm import IKResult, Robot, normalise
+from datagen.ik.mjcf import LOWER, UPPER
 
 STEPS = ("A", "B", "C", "D")
 
 
 @dataclass(frozen=True)
 class IKParams:
-    """params.yaml `ik` (the solver settings live in datagen.robot.IKSettings)."""
+    """params.yaml `ik` (the solver settings live in datagen.ik.IKSettings)."""
 
     target: str
     rest: tuple[float, ...]
@@ -34,11 +35,11 @@ class IKParams:
         """From `ik` (checked by pipeline.params.ik); the rest pose must lie within the limits."""
         p = params["ik"]
         rest = tuple(float(v) for v in p["rest"])
-        if np.any(np.array(rest) < rb.LOWER) or np.any(np.array(rest) > rb.UPPER):
+        if np.any(np.array(rest) < LOWER) or np.any(np.array(rest) > UPPER):
             raise ParamsError(
                 "ik.rest",
                 f"{list(rest)}: expected 6 angles within the joint limits "
-                f"{np.round(rb.LOWER, 3).tolist()} .. {np.round(rb.UPPER, 3).tolist()} rad",
+                f"{np.round(LOWER, 3).tolist()} .. {np.round(UPPER, 3).tolist()} rad",
             )
         return cls(
             target=str(p["target"]),
@@ -56,12 +57,12 @@ def target_torso(board: Board, cell: Sequence[int], displacement: Sequence[float
     return board.to_torso(board.cell_centre(*cell) + np.asarray(displacement, float))
 
 
-def solve_prepare(robot: rb.Robot, p: IKParams) -> rb.IKResult:
+def solve_prepare(robot: Robot, p: IKParams) -> IKResult:
     """Step A: from the rest pose, lift the hand to the prepare point (same for every cell)."""
     return robot.solve_ik(robot.board.to_torso(np.asarray(p.prepare_in_board)), np.asarray(p.rest))
 
 
-def solve_approach(robot: rb.Robot, target: np.ndarray, step_a: rb.IKResult, p: IKParams) -> list[rb.IKResult]:
+def solve_approach(robot: Robot, target: np.ndarray, step_a: IKResult, p: IKParams) -> list[IKResult]:
     """Steps B, C, D towards a torso-frame target, each warm-started from (and pulled towards)
     the previous step's angles."""
     out, q = [], step_a.q
@@ -72,13 +73,13 @@ def solve_approach(robot: rb.Robot, target: np.ndarray, step_a: rb.IKResult, p: 
     return out
 
 
-def _rows(key: Mapping[str, Any], results: Sequence[rb.IKResult], tol: float) -> list[dict[str, Any]]:
+def _rows(key: Mapping[str, Any], results: Sequence[IKResult], tol: float) -> list[dict[str, Any]]:
     return [
         {
             **key,
             "step": s,
             "q": r.q.tolist(),
-            "q_norm": np.clip(rb.normalise(r.q), 0.0, 1.0).tolist(),
+            "q_norm": np.clip(normalise(r.q), 0.0, 1.0).tolist(),
             "error_m": r.error_m,
             "reachable": bool(r.error_m <= tol),
         }
@@ -86,7 +87,7 @@ def _rows(key: Mapping[str, Any], results: Sequence[rb.IKResult], tol: float) ->
     ]
 
 
-def solve_grid(robot: rb.Robot, p: IKParams, progress: bool = True) -> pd.DataFrame:
+def solve_grid(robot: Robot, p: IKParams, progress: bool = True) -> pd.DataFrame:
     """All cells of the 8 x 8 x levels grid through A-D: the rows of grid.parquet."""
     b = robot.board
     step_a = solve_prepare(robot, p)

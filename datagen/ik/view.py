@@ -6,7 +6,7 @@ import os
 
 import mujoco
 
-from datagen.robot.egl import _prepare_egl
+from datagen.ik.egl import _prepare_egl
 
 
 def renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
