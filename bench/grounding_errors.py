@@ -57,6 +57,7 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
     import torch
     from torch.utils.data import DataLoader
 
+    from core.workspace import stage_paths
     from model.batch import collate
     from model.checkpoint import load
     from model.data import ShardDataset
@@ -68,8 +69,9 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
             f"{checkpoint}: fusion {model.config.visuomotor.fusion!r}: only the grounded head attends to a block"
         )
     cfg = model.config
+    shards = ROOT / stage_paths("evaluate", ROOT / "dvc.yaml")["shards"]  # the workspace's, as evaluate reads them
     dataset = ShardDataset(
-        ROOT / "data" / "shards",
+        shards,
         "val",
         input_size=cfg.input_size,
         tokenizer=model.tokenizer,

@@ -24,7 +24,17 @@ from evaluation.results import compute_results, json_safe
 from model.checkpoint import load
 from pipeline import evaluate
 from tests.fixtures.cameras import look_at_calibration
-from tests.fixtures.evaluate import EVAL, IMG_H, IMG_W, LAYOUTS, board_params, build_fixture, stage_params, tiny_model
+from tests.fixtures.evaluate import (
+    EVAL,
+    IMG_H,
+    IMG_W,
+    LAYOUTS,
+    board_params,
+    build_fixture,
+    run_stage,
+    stage_params,
+    tiny_model,
+)
 from tests.fixtures.project import eval_params
 from tools import predict as predict_cli
 
@@ -123,16 +133,7 @@ def test_per_background_and_training_rows(built, tmp_path):
     figures beside them, per background too."""
     params = stage_params()
     params["evaluate"] = {**EVAL, "max_samples": 6, "train_samples": 4}
-    m = evaluate.run(
-        params,
-        shard_dir=built["shards"],
-        models_dir=built["models"],
-        etr_dir=built["etr"],
-        ik_dir=built["ik"],
-        calib_dir=built["calibration"],
-        reports_dir=tmp_path,
-        progress=False,
-    )
+    m = run_stage(built, params, tmp_path)
     assert m["samples"] == 6 and m["evaluated"] == {"val_samples": 6, "val_samples_in_split": 10, "train_samples": 4}
     assert m["train_split"]["samples"] == 4 and m["val_split"]["mse"] == m["visuomotor"]["mse"]
     pb = pd.read_csv(tmp_path / "evaluate" / "per_background.csv")
@@ -152,16 +153,7 @@ def test_one_training_row_is_refused_in_one_line(built, tmp_path):
     params = stage_params()
     params["evaluate"] = {**EVAL, "train_samples": 1}
     with pytest.raises(InputError, match=r"train: samples: 1 sample\(s\): the shuffled-sentence control needs >= 2"):
-        evaluate.run(
-            params,
-            shard_dir=built["shards"],
-            models_dir=built["models"],
-            etr_dir=built["etr"],
-            ik_dir=built["ik"],
-            calib_dir=built["calibration"],
-            reports_dir=tmp_path,
-            progress=False,
-        )
+        run_stage(built, params, tmp_path)
 
 
 def test_command_line_names_every_folder(monkeypatch, capsys):
@@ -180,16 +172,7 @@ def test_command_line_names_every_folder(monkeypatch, capsys):
 def test_refuses_a_model_of_another_joint_normalisation(built, tmp_path):
     models = tiny_model(tmp_path / "models", built["shards"], normalisation=None)
     with pytest.raises(InputError, match="normalised"):
-        evaluate.run(
-            stage_params(),
-            shard_dir=built["shards"],
-            models_dir=models,
-            etr_dir=built["etr"],
-            ik_dir=built["ik"],
-            calib_dir=built["calibration"],
-            reports_dir=tmp_path / "r",
-            progress=False,
-        )
+        run_stage(built, stage_params(), tmp_path / "r", models=models)
 
 
 def test_shuffled_path_equals_forward(built):
