@@ -13,13 +13,18 @@ from core.errors import InputError
 DVC_YAML = Path("dvc.yaml")
 
 
-def stage_paths(stage: str, dvc_yaml: Path = DVC_YAML) -> dict[str, Path]:
-    """The `--name PATH` options of `stage`'s command as {name: PATH} (dashes as underscores)."""
+def stage_command(stage: str, dvc_yaml: Path = DVC_YAML) -> list[str]:
+    """The words of `stage`'s command in dvc.yaml (a foreach stage's `${item}` left as it is)."""
     try:
         spec = yaml.safe_load(dvc_yaml.read_text())["stages"][stage]
+        return shlex.split(spec.get("do", spec)["cmd"])
     except (OSError, KeyError, TypeError, yaml.YAMLError) as e:
         raise InputError(dvc_yaml, f"stage {stage!r}", f"cannot be read: {e}") from e
-    words = shlex.split(spec.get("do", spec)["cmd"])
+
+
+def stage_paths(stage: str, dvc_yaml: Path = DVC_YAML) -> dict[str, Path]:
+    """The `--name PATH` options of `stage`'s command as {name: PATH} (dashes as underscores)."""
+    words = stage_command(stage, dvc_yaml)
     paths = {}
     for option, value in zip(words, words[1:], strict=False):
         if option.startswith("--") and not value.startswith("--") and "${" not in value:
