@@ -7,7 +7,10 @@ into the head's MLP, trained on the training backgrounds, measured on the valida
     python -m bench.geometry_oracle --frame board --input-size 384 224 --heads regress cell
 
 --heads: `regress` (the MLP regresses the joints) and/or `cell` (the cell head: grid-cell logits
-from the geometry and the rays' prior, the IK table's joints under them; camera rays only).
+from the geometry and the rays' prior, the IK table's joints under them; camera rays only). The
+cell head's misses are split into level and square, and its reach is also given with the target's
+level known (the best cell of the true level): one box cannot tell a block on a block from one a
+cell further back, which `visuomotor.level_features` reads from the image instead.
 --frame board: boxes and cameras in each background's board crop (core.crop), as the model sees
 them with train.frame: board. Reach success: the grasp site (forward kinematics of the predicted
 joints) within 13 mm (half a block edge) of the target's centre, per validation background too.
@@ -151,9 +154,36 @@ def run(
         "per_background_reach_success": {bg: float(ok[bgva == bg].mean()) for bg in sorted(set(bgva))},
     }
     if pva_cells is not None:
-        hit = pva_cells.argmax(1).numpy() == cell_index(torch.from_numpy(cellva), grid).numpy()
-        out["val_cell_accuracy"] = float(hit.mean())
+        true_cells = cell_index(torch.from_numpy(cellva), grid)
+        out.update(level_figures(pva_cells, true_cells, head, cellva, lower, upper, board))
     return out
+
+
+def level_figures(cell_logits, true_cells, head, cells, lower, upper, board) -> dict:
+    """The cell head's accuracy, split into its level and its square, its reach with mode
+    decoding (the argmax cell's joints: `decode: mode`) and its reach where the level is given
+    (the argmax over the true level's cells): what a head that knows how high the target stands
+    could reach from the same box."""
+    import torch
+
+    levels = board.levels
+    pred = cell_logits.argmax(1)
+    right_level = pred % levels == true_cells % levels
+    right_square = pred // levels == true_cells // levels
+    on_level = (torch.arange(cell_logits.shape[1])[None] % levels) == (true_cells[:, None] % levels)
+    given = cell_logits.masked_fill(~on_level, float("-inf")).argmax(1)
+
+    def success(pick) -> float:
+        return float((reach(head.cell_joints[pick].numpy(), cells, lower, upper, board) <= board.block_size / 2).mean())
+
+    return {
+        "val_cell_accuracy": float((pred == true_cells).float().mean()),
+        "val_level_accuracy": float(right_level.float().mean()),
+        "val_square_accuracy_at_right_level": float(right_square[right_level].float().mean()),
+        "val_cell_accuracy_level_given": float((given == true_cells).float().mean()),
+        "val_reach_success_mode": success(pred),
+        "val_reach_success_level_given": success(given),
+    }
 
 
 def main() -> None:
@@ -192,7 +222,14 @@ def main() -> None:
             f"val MSE {r['val_mse']:.4f} = {r['val_ratio']:.3f} x constant ({r['val_constant_mse']:.4f}); "
             f"train {r['train_mse'] / r['train_constant_mse']:.3f} x; reach success {r['val_reach_success']:.3f} "
             f"(median {r['val_median_distance_mm']:.1f} mm)"
-            + (f", cell accuracy {r['val_cell_accuracy']:.3f}" if "val_cell_accuracy" in r else "")
+            + (
+                f", cell accuracy {r['val_cell_accuracy']:.3f} (level {r['val_level_accuracy']:.3f}, square at the "
+                f"right level {r['val_square_accuracy_at_right_level']:.4f}); level given: cell accuracy "
+                f"{r['val_cell_accuracy_level_given']:.3f}, reach {r['val_reach_success_level_given']:.3f} (mode "
+                f"decoding without it {r['val_reach_success_mode']:.3f})"
+                if "val_cell_accuracy" in r
+                else ""
+            )
             + "; per val background reach "
             + ", ".join(f"{k} {v:.2f}" for k, v in r["per_background_reach_success"].items())
             + f"; {r['steps']} steps of {r['batch']} in {r['seconds']:.1f} s"

@@ -10,8 +10,8 @@ sample falls in one class:
 
 - `right block, right cell`: the attended box overlaps the target's box by IoU >= 0.5 and the
   argmax cell is the target's;
-- `right block, wrong level` / `right block, wrong x-y`: the box is the target's, the cell is not
-  (its level only / its square);
+- `right block, wrong level` / `right block, wrong x-y` / `right block, wrong x-y and level`: the
+  box is the target's, the cell is not (its level only / its square only / both);
 - `other block`: the attended box overlaps another block of the scene better than the target;
 - `no block`: it overlaps no block by IoU >= 0.5.
 
@@ -33,7 +33,14 @@ import numpy as np
 from bench.figures import write_figures
 
 ROOT = Path(__file__).resolve().parents[1]
-CLASSES = ("right block, right cell", "right block, wrong level", "right block, wrong x-y", "other block", "no block")
+CLASSES = (
+    "right block, right cell",
+    "right block, wrong level",
+    "right block, wrong x-y",
+    "right block, wrong x-y and level",
+    "other block",
+    "no block",
+)
 MATCH_IOU = 0.5
 
 
@@ -47,8 +54,10 @@ def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell:
     if on_target >= MATCH_IOU and on_target >= on_other:
         if tuple(cell) == tuple(true_cell):
             return CLASSES[0]
-        return CLASSES[1] if tuple(cell[:2]) == tuple(true_cell[:2]) else CLASSES[2]
-    return CLASSES[3] if on_other >= MATCH_IOU else CLASSES[4]
+        if tuple(cell[:2]) == tuple(true_cell[:2]):
+            return CLASSES[1]
+        return CLASSES[2] if cell[2] == true_cell[2] else CLASSES[3]
+    return CLASSES[-2] if on_other >= MATCH_IOU else CLASSES[-1]  # other block / no block
 
 
 def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) -> list[dict[str, Any]]:
@@ -138,10 +147,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     per_background = {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())}
     figures = {"samples": len(rows), "all": overall, "per_background": per_background}
     print(f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}")
-    print(f"{'':26} {'all':>6} " + " ".join(f"{bg:>6}" for bg in per_background))
+    print(f"{'':32} {'all':>6} " + " ".join(f"{bg:>6}" for bg in per_background))
     for c in CLASSES:
         cols = " ".join(f"{v[c]:6.3f}" for v in per_background.values())
-        print(f"{c:26} {overall[c]:6.3f} {cols}")
+        print(f"{c:32} {overall[c]:6.3f} {cols}")
     path = write_figures("grounding_errors", figures, a.json)
     print(f"wrote {path}")
 

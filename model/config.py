@@ -124,6 +124,7 @@ class VisuomotorConfig(Part):
     camera: bool = rule(False, Bool())  # the image's camera (intrinsics, board pose) as an input of the joints
     class_prior: bool = rule(False, Bool())  # grounded, loss cls > 0: the attention reads the named class's scores
     decode: str = rule("mean", Choice(DECODES))  # grounded, at inference: mean (expected) or mode (top ones)
+    level_features: bool = rule(False, Bool())  # reach cell: per-level logits from the attended image features
 
     def check_values(self) -> None:
         if self.reach == "cell" and self.fusion != "grounded":
@@ -132,6 +133,8 @@ class VisuomotorConfig(Part):
             )
         if self.reach == "cell" and not self.camera:
             raise self.fail("reach", "the cell head needs the camera (visuomotor.camera: true)")
+        if self.level_features and self.reach != "cell":
+            raise self.fail("level_features", "per-level logits are added to the cell head's: reach cell")
         if self.replay and self.feature_dim:
             raise self.fail("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
 
@@ -259,10 +262,13 @@ class ModelConfig(Part):
         return shapes
 
     def to_dict(self) -> dict[str, Any]:
-        """The flat dict that checkpoints, config.json and the resume fingerprint store (FLAT_KEYS)."""
+        """The flat dict that checkpoints, config.json and the resume fingerprint store (FLAT_KEYS;
+        a key of ADDED_KEYS only where it differs from its default)."""
         flat: dict[str, Any] = {}
         for key, part, name in FLAT_KEYS:
             value = getattr(getattr(self, part) if part else self, name)
+            if key in ADDED_KEYS and value == ADDED_KEYS[key]:
+                continue
             flat[key] = list(value) if isinstance(value, tuple) else value
         return flat
 
@@ -301,6 +307,22 @@ def _flat_keys() -> tuple[tuple[str, str | None, str], ...]:
 
 
 FLAT_KEYS = _flat_keys()
+
+
+def _added_keys(*keys: str) -> dict[str, Any]:
+    """{flat key: its field's default} for keys added after the first checkpoints were written."""
+    hints = typing.get_type_hints(ModelConfig)
+    out: dict[str, Any] = {}
+    for key, part, name in FLAT_KEYS:
+        if key in keys:
+            owner = hints[part] if part else ModelConfig
+            out[key] = next(f.default for f in fields(owner) if f.name == name)
+    return out
+
+
+# Written to the flat dict only where set (not their default), so that a config which does not use
+# them keeps the checkpoint bytes and the resume fingerprint it had before they existed.
+ADDED_KEYS = _added_keys("level_features")
 
 
 def _convert(kind: Any, value: Any, key: str) -> Any:
@@ -361,4 +383,13 @@ def config_from_params(
     return from_mapping(ModelConfig, source)
 
 
-__all__ = ["ModelConfig", "config_from_params", "from_mapping", "FLAT_KEYS", "BACKBONES", "FUSIONS", "REACHES"]
+__all__ = [
+    "ModelConfig",
+    "config_from_params",
+    "from_mapping",
+    "FLAT_KEYS",
+    "ADDED_KEYS",
+    "BACKBONES",
+    "FUSIONS",
+    "REACHES",
+]

@@ -15,6 +15,8 @@ joints.
     cells   = MLP(geo') - |hit_l - c_xy|^2 / 2 sigma^2     (reach 'cell', goes past the paper): logits
               over the squares x squares x levels grid cells; geo' adds the rays through the box's
               top and bottom centres, hit_l is the centre ray's cut with level l's plane (in cells)
+            (+ level(attended features)[z], level_features: how high the target stands, read from the
+              image; the box alone cannot tell a block on a block from one a cell further back)
     joints  = softmax(cells) @ IK table                    the IK table's normalised joints per cell, so
                                                             that a right cell gives the label exactly
             | IK table[argmax cells]                       (decode 'mode': the joints of one cell, which
@@ -143,6 +145,7 @@ class GroundedReachHead(nn.Module):
         norm_layer: Callable[[int], nn.Module] | None = None,
         num_classes: int = 0,
         decode: str = "mean",
+        level_features: bool = False,
     ):
         super().__init__()
         if decode not in DECODES:
@@ -165,6 +168,8 @@ class GroundedReachHead(nn.Module):
         self.reach_mode, self.squares = reach, int(squares)
         n_cells = self.squares * self.squares * levels
         n_geo = levels * 4 + 3 + 4 if camera else 4
+        if level_features and reach != "cell":
+            raise ValueError("level_features add per-level logits to the cells: they need reach 'cell'")
         if reach == "cell":
             if not camera:
                 raise ValueError("the cell head needs the camera")
@@ -187,6 +192,13 @@ class GroundedReachHead(nn.Module):
             ij = torch.stack(torch.meshgrid(torch.arange(self.squares), torch.arange(self.squares), indexing="ij"), -1)
             centres = (ij.float() + 0.5).view(-1, 1, 2).expand(-1, levels, 2).reshape(-1, 2)  # [cells, 2]
             self.register_buffer("cell_centres", centres, persistent=False)
+        # level_features: per-level logits from the attended features (zero at the start: the
+        # geometry's prior alone); trained through the cells' cross-entropy on real samples only
+        self.level: nn.Module | None = None
+        if level_features:
+            self.level = glorot_(nn.Sequential(nn.Linear(in_channels, 64), nn.ReLU(), nn.Linear(64, levels)))
+            last = cast(nn.Linear, cast(nn.Sequential, self.level)[-1])
+            nn.init.zeros_(last.weight)
         glorot_(self.sentence)
         if self.feature is not None:
             glorot_(self.feature)
@@ -297,8 +309,9 @@ class GroundedReachHead(nn.Module):
             raise ValueError(f"cell table of shape {tuple(table.shape)}, expected {tuple(current.shape)}")
         current.copy_(table.to(current))
 
-    def cell_logits(self, x: Tensor) -> Tensor:
-        """Logits over the grid cells [B, cells] from the geometry features (reach 'cell')."""
+    def cell_logits(self, x: Tensor, level_logits: Tensor | None = None) -> Tensor:
+        """Logits over the grid cells [B, cells] from the geometry features (reach 'cell'), plus
+        level_logits [B, levels] at every cell of that level where given."""
         n = self.levels
         px, py = x[:, 0 : 4 * n : 4], x[:, 1 : 4 * n : 4]  # centre ray's hits, 0..1 on the board
         hit = torch.stack([px, py], 2) * self.levels  # [B, levels, 2] in cells (px is x / (square * levels))
@@ -306,13 +319,18 @@ class GroundedReachHead(nn.Module):
         hit_cells = hit[:, None].expand(-1, self.squares * self.squares, -1, -1).reshape(x.shape[0], -1, 2)
         # squared distance, capped at 4 cells: far cells all get the same penalty (bounded loss)
         d2 = ((hit_cells - cast(Tensor, self.cell_centres)[None]) ** 2).sum(-1).clamp(max=16.0)
-        return self.mlp(x) - d2 / (2 * torch.exp(2 * self.log_sigma))
+        logits = self.mlp(x) - d2 / (2 * torch.exp(2 * self.log_sigma))
+        if level_logits is None:
+            return logits
+        # grid order (x, y, z): z varies fastest, so [B, cells] is [B, squares^2, levels]
+        return (logits.view(x.shape[0], -1, n) + level_logits[:, None, :].to(logits.dtype)).flatten(1)
 
-    def outputs(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
-        """(normalised joints, cell logits or None) from the features of the MLP."""
+    def outputs(self, x: Tensor, level_logits: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """(normalised joints, cell logits or None) from the features of the MLP (and, reach
+        'cell', the per-level logits of level_features)."""
         if self.reach_mode != "cell":
             return self.mlp(x), None
-        cells = self.cell_logits(x)
+        cells = self.cell_logits(x, level_logits)
         table = cast(Tensor, self.cell_joints)
         if self.decode == "mode" and not self.training:
             return table[cells.argmax(1)], cells
@@ -345,7 +363,7 @@ class GroundedReachHead(nn.Module):
         x = self.geometry(box, camera)
         if self.feature is not None:
             x = torch.cat([x, self.feature(feats)], 1)
-        joints, cells = self.outputs(x)
+        joints, cells = self.outputs(x, self.level(feats) if self.level is not None else None)
         return joints, logits, cells
 
     def replay_loss(

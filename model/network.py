@@ -287,6 +287,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             norm_layer=head_norm_layer(config.norm),
             num_classes=config.num_classes if config.uses_class_prior else 0,
             decode=vm.decode,
+            level_features=vm.level_features,
         )
     else:
         visuomotor = VisuomotorHead(

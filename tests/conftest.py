@@ -21,3 +21,16 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def ci_subset(tmp_path_factory):
+    """A copy of the project after `dvc exp run` of the CI configuration (pipeline_repo.QUICK),
+    once per test process, for the modules that read it and leave it as it is (mark them
+    xdist_group "dvc", so that they share one worker's copy and DVC cache)."""
+    from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, shared_cache
+
+    root = make_repo(tmp_path_factory.mktemp("pipeline"))
+    shared_cache(root, tmp_path_factory)  # stages another module already ran come from the run cache
+    dvc(root, "exp", "run", *quick_args())
+    return root

@@ -60,7 +60,7 @@ SECTION: dict[str, Spec] = {
                 rules_of(
                     VISUOMOTOR,
                     *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
-                    *("decode", "camera", "visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
+                    *("decode", "level_features", "camera", "visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
                 )
             ),
         }

@@ -8,13 +8,14 @@ import copy
 import hashlib
 import json
 import typing
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import pytest
 
 from core.blocks import CLASS_NAMES
 from core.params import Section
 from model.config import (
+    ADDED_KEYS,
     FLAT_KEYS,
     AnchorConfig,
     LanguageConfig,
@@ -27,7 +28,8 @@ from model.config import (
 from pipeline.params import train as train_schema
 from tests.fixtures.project import PARAMS
 
-# The flat dict's keys in their order, as written by every checkpoint so far (model.pt, config.json).
+# The flat dict's keys in their order, as written by every checkpoint so far (model.pt, config.json);
+# keys added since (ADDED_KEYS: level_features) are written only where set.
 TODAYS_KEYS = [
     "backbone", "input_size", "size_divisible", "norm", "trainable_layers", "fpn_channels", "pyramid_levels",
     "head_depth", "crop", "crop_margin", "class_names", "anchor_sizes", "anchor_ratios", "anchor_scales",
@@ -87,7 +89,7 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     train, board = PARAMS["train"], PARAMS["backgrounds"]["board"]
     cfg = from_params()
     flat = cfg.to_dict()
-    assert list(flat) == TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS]
+    assert list(flat) == TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
     for key, where in FROM_TRAIN.items():
         value = dotted(train, where)
         assert flat[key] == value and type(flat[key]) is type(value), key
@@ -112,6 +114,15 @@ def test_the_defaults_flat_dict_and_its_fingerprint_text_are_todays() -> None:
     text = json.dumps(flat, sort_keys=True, default=list)
     assert hashlib.sha256(text.encode()).hexdigest() == TODAYS_DEFAULTS_SHA
     assert ModelConfig.from_dict(TODAYS_DEFAULTS) == ModelConfig()  # a checkpoint written before loads
+
+
+def test_an_added_key_is_written_where_set_and_read_back() -> None:
+    cfg = ModelConfig(visuomotor=VisuomotorConfig(fusion="grounded", camera=True, reach="cell", level_features=True))
+    flat = cfg.to_dict()
+    assert flat["level_features"] is True
+    assert list(flat) == [key for key, _, _ in FLAT_KEYS]  # in its place, after decode
+    assert ModelConfig.from_dict(json.loads(json.dumps(flat))) == cfg
+    assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig()).to_dict()
 
 
 def test_the_parts_mirror_params_train() -> None:
@@ -165,7 +176,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 10 + 3 + 6 + 13 + 4
+    assert checked == 10 + 3 + 6 + 14 + 4
 
 
 @pytest.mark.parametrize(
@@ -176,6 +187,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
         (lambda: ModelConfig(fpn_channels=4), "fpn_channels: 4 .*>= 8"),
         (lambda: VisuomotorConfig(fusion="late"), "visuomotor.fusion: 'late'"),
         (lambda: VisuomotorConfig(reach="cell", fusion="grounded"), "visuomotor.reach=.*needs the camera"),
+        (lambda: VisuomotorConfig(level_features=True), "visuomotor.level_features=.*reach cell"),
         (lambda: VisuomotorConfig(pooled_size=(3,)), r"visuomotor.pooled_size: \[3\]"),
         (lambda: LanguageConfig(d_model=10, heads=4), "language.d_model=10: must be divisible by heads=4"),
         (lambda: LossConfig(reg=float("nan")), "loss.reg: nan"),

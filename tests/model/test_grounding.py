@@ -93,7 +93,7 @@ def test_the_cell_head_outputs_the_ik_tables_joints_exactly_for_a_one_hot_cell(c
     h = cell_head()
     one_hot = torch.full((1, 512), -1e4)
     one_hot[0, cell] = 1e4
-    monkeypatch.setattr(h, "cell_logits", lambda x: one_hot)
+    monkeypatch.setattr(h, "cell_logits", lambda x, level_logits=None: one_hot)
     joints, logits = h.outputs(torch.zeros(1, 10))
     assert logits is not None
     assert torch.equal(joints[0], h.cell_joints[cell])
@@ -119,6 +119,47 @@ def test_the_cell_prior_is_highest_on_the_cell_the_ray_meets_at_each_level(cell:
     assert int(cell_index(torch.tensor([cell]), (8, 8))) == (x * 8 + y) * 8 + z
 
 
+def box_on_cell(cell: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A 16-px box (input pixels) centred on the block at `cell` and the camera vector."""
+    calib = look_at_calibration(BOARD)
+    u, v = project_board_points(calib, BOARD.cell_centre(*cell), IMAGE)
+    sx, sy = INPUT[0] / IMAGE[0], INPUT[1] / IMAGE[1]
+    box = torch.tensor([[u * sx - 8, v * sy - 8, u * sx + 8, v * sy + 8]], dtype=torch.float32)
+    return box, torch.from_numpy(camera_vector(scaled_camera(calib, IMAGE)))[None]
+
+
+@pytest.mark.parametrize("cell", [(3, 5, 0), (7, 7, 2), (4, 1, 6)])
+def test_level_features_pick_the_level_and_the_rays_the_cell_on_it(cell: tuple[int, int, int]) -> None:
+    """The per-level logits start at zero (the geometry's prior alone); where they name the level,
+    the best cell is the block's: the box fixes x-y once its level is known."""
+    h = head(reach="cell", level_features=True)
+    torch.nn.init.zeros_(h.mlp[-1].weight)
+    torch.nn.init.zeros_(h.mlp[-1].bias)
+    box, cam = box_on_cell(cell)
+    geo = h.geometry(box, cam)
+    assert h.level is not None
+    torch.testing.assert_close(h.cell_logits(geo, h.level(torch.randn(1, 16))), h.cell_logits(geo))
+    level = torch.full((1, 8), -50.0)
+    level[0, cell[2]] = 50.0
+    x, y, z = cell
+    assert int(h.cell_logits(geo, level).argmax()) == (x * 8 + y) * 8 + z
+
+
+def test_level_features_learn_from_the_cells_loss_and_need_the_cell_head() -> None:
+    h = head(reach="cell", level_features=True)
+    h.set_cell_joints(torch.rand(512, 6, generator=torch.Generator().manual_seed(0)))
+    box, cam = box_on_cell((2, 3, 1))
+    features = [torch.randn(1, 16, 34, 62)]
+    boxes = box[:, None].expand(1, 34 * 62 * 9, 4)
+    tokens = torch.randn(1, 5, 8)
+    _, _, cells = h(features, tokens, torch.ones(1, 5, dtype=torch.bool), boxes, cam)
+    assert cells is not None
+    h.cell_loss(cells, torch.tensor([(2 * 8 + 3) * 8 + 1])).backward()
+    assert h.level is not None and h.level[-1].weight.grad is not None and h.level[-1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="reach 'cell'"):
+        head(level_features=True)
+
+
 def test_the_cell_head_learns_from_replay_and_its_loss_includes_the_cell() -> None:
     h = cell_head()
     h.replay, h.replay_batch = 64, 8
@@ -134,7 +175,7 @@ def test_mode_decoding_gives_one_cells_joints_and_mean_decoding_their_expectatio
     h = cell_head().eval()
     logits = torch.full((1, 512), -30.0)
     logits[0, 10], logits[0, 11] = 1.0, 0.9  # two neighbouring cells, nearly tied
-    monkeypatch.setattr(h, "cell_logits", lambda x: logits)
+    monkeypatch.setattr(h, "cell_logits", lambda x, level_logits=None: logits)
     mean, _ = h.outputs(torch.zeros(1, 10))
     h.decode = "mode"
     mode, _ = h.outputs(torch.zeros(1, 10))

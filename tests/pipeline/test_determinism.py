@@ -4,8 +4,8 @@ The cause of the differences once seen (7 of 15 photos, 2-62 pixels): pyrender k
 nodes in sets ordered by memory address, and both the draw order of meshes at equal distance and
 the order of the lights in the shader's sum followed it (datagen/backgrounds/ OrderedScene). The
 stage runs here are separate processes, so memory addresses differ between them as between two
-users' runs. The end-to-end check (two fresh clones' `dvc repro shards` on the CI subset) is
-marked slow, like the other DVC end-to-end tests."""
+users' runs. The end-to-end check (a fresh clone's `dvc repro shards` on the CI subset against the session's
+CI-subset copy) is marked slow, like the other DVC end-to-end tests."""
 
 from __future__ import annotations
 
@@ -111,21 +111,21 @@ def test_render_rerun_writes_identical_bytes(tmp_path):
 
 
 @pytest.mark.slow
-def test_two_fresh_clones_repro_the_ci_subset_identically(tmp_path):
-    """Two fresh copies of the project, each with its own DVC cache, `dvc repro shards` on the
-    CI subset: every file under data/backgrounds, data/renders and data/shards is identical."""
+@pytest.mark.xdist_group("dvc")
+def test_a_fresh_clone_repros_the_ci_subset_identically(tmp_path, ci_subset):
+    """A fresh copy of the project with its own DVC cache, `dvc repro shards` on the CI subset,
+    against the session's CI-subset copy (tests/conftest.py, its own process and cache): every
+    file under data/backgrounds, data/renders and data/shards is identical."""
     from tests.fixtures.pipeline_repo import dvc, make_repo, run
 
-    hashes = []
-    for name in ("clone1", "clone2"):
-        root = make_repo(tmp_path / name)
-        params = yaml.safe_load((root / "params.yaml").read_text())
-        params["subset"] = 50
-        params["render"]["workers"] = 1
-        (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-        run(root, "git", "commit", "-qam", "the CI subset")
-        dvc(root, "repro", "shards")
-        hashes.append(tree_hashes(root, "data/backgrounds", "data/renders", "data/shards"))
+    root = make_repo(tmp_path / "clone")
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    params["subset"] = 50
+    params["render"]["workers"] = 1  # the data stages' params as the CI subset sets them (QUICK)
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    run(root, "git", "commit", "-qam", "the CI subset")
+    dvc(root, "repro", "shards")
+    hashes = [tree_hashes(r, "data/backgrounds", "data/renders", "data/shards") for r in (ci_subset, root)]
     assert any(k.startswith("data/shards/") for k in hashes[0]) and len(hashes[0]) > 30
     different = sorted(k for k in hashes[0].keys() | hashes[1].keys() if hashes[0].get(k) != hashes[1].get(k))
-    assert not different, f"{len(different)} files differ between the clones: {different[:10]}"
+    assert not different, f"{len(different)} files differ between the copies: {different[:10]}"

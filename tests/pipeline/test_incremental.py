@@ -24,7 +24,7 @@ import yaml
 
 from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, shared_cache
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dvc")]
 
 # Two training iterations: these tests are about which stages run, not what they learn.
 FAST = ("train.iterations=2", "train.log_every=1", "train.plateau_every=2", "train.checkpoint_every=2")

@@ -9,18 +9,15 @@ import pandas as pd
 import pytest
 import yaml
 
-from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, shared_cache
+from tests.fixtures.pipeline_repo import dvc
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dvc")]
 
 
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory):
-    """A copy of the project after `dvc exp run` of the quick configuration."""
-    root = make_repo(tmp_path_factory.mktemp("pipeline"))
-    shared_cache(root, tmp_path_factory)  # stages another module already ran come from the run cache
-    dvc(root, "exp", "run", *quick_args())
-    return root
+def repo(ci_subset):
+    """A copy of the project after `dvc exp run` of the quick configuration (tests/conftest.py)."""
+    return ci_subset
 
 
 def test_every_stage_ran_and_is_up_to_date(repo):

@@ -104,6 +104,32 @@ def test_grounding_error_classes():
     assert classify(near_target, target, other, (1, 2, 3), (1, 2, 3)) == CLASSES[0]
     assert classify(near_target, target, other, (1, 2, 4), (1, 2, 3)) == "right block, wrong level"
     assert classify(near_target, target, other, (2, 2, 3), (1, 2, 3)) == "right block, wrong x-y"
+    assert classify(near_target, target, other, (1, 3, 2), (1, 2, 3)) == "right block, wrong x-y and level"
     assert classify(other + 1, target, other, (1, 2, 3), (1, 2, 3)) == "other block"
     assert classify(np.array([[60.0, 60.0, 70.0, 70.0]]), target, other, (1, 2, 3), (1, 2, 3)) == "no block"
     assert classify(near_target, target, other[:0], (1, 2, 3), (1, 2, 3)) == CLASSES[0]  # a lone block
+
+
+def test_the_oracles_level_figures_tell_a_wrong_level_from_a_wrong_square():
+    """Three samples: right cell; the right square one level too high; a wrong square at the right
+    level. With the level given, the first two are right and the third stays wrong."""
+    import torch
+
+    from bench.geometry_oracle import level_figures
+    from model.grounding import GroundedReachHead
+    from tests.fixtures.project import BOARD
+
+    head = GroundedReachHead(8, 9, 8, (320, 192), (320, 192), hidden=(8,), camera=True, reach="cell")
+    head.set_cell_joints(torch.rand(512, 6, generator=torch.Generator().manual_seed(0)))
+    cells = np.array([[2, 3, 0], [4, 4, 1], [5, 1, 0]])
+    true = torch.tensor([(x * 8 + y) * 8 + z for x, y, z in cells])
+    logits = torch.zeros(3, 512)
+    logits[0, true[0]] = 5.0
+    logits[1, true[1] + 1], logits[1, true[1]] = 5.0, 4.0  # one level up first, the target's cell next
+    logits[2, ((5 * 8 + 2) * 8) + 0] = 5.0  # the square beside the target's, on its level
+    figures = level_figures(logits, true, head, cells, np.zeros(6), np.ones(6), BOARD)
+    assert figures["val_cell_accuracy"] == pytest.approx(1 / 3)
+    assert figures["val_level_accuracy"] == pytest.approx(2 / 3)
+    assert figures["val_square_accuracy_at_right_level"] == pytest.approx(1 / 2)
+    assert figures["val_cell_accuracy_level_given"] == pytest.approx(2 / 3)
+    assert 0.0 <= figures["val_reach_success_mode"] <= figures["val_reach_success_level_given"] <= 1.0

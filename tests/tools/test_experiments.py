@@ -212,6 +212,7 @@ def study(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("dvc")
 def test_exp_show_lists_every_runs_params_and_metrics(study):
     exps = {e.name: e for e in parse_exp_show(json.loads(dvc(study, "exp", "show", "--json").stdout))}
     for key, _, w in ABLATION_ROWS:
@@ -224,6 +225,7 @@ def test_exp_show_lists_every_runs_params_and_metrics(study):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("dvc")
 def test_ablation_report_has_all_four_rows_with_numbers(study):
     md = (study / "reports/ablation.md").read_text()
     assert "visuomotor.mse" in md

@@ -49,6 +49,15 @@ R10_320: dict[str, Any] = {
     "train.anchors.sizes": [10, 20, 40],
     **PRE_PRIOR,
 }
+R10_320_PRIOR_SHORT: dict[str, Any] = {
+    **R10_320,
+    "train.visuomotor.class_prior": True,
+    "train.visuomotor.decode": "mode",
+    "train.iterations": 750,
+    "train.warmup": 50,
+    "train.visuomotor.replay_batch": 64,
+    **SHORT_EVAL,
+}
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     "r18-384-short": (
         "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
@@ -79,15 +88,12 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "r10-320-prior-short": (
         "r10-320-short with the class prior in the grounding and mode decoding (params.yaml's head)",
-        {
-            **R10_320,
-            "train.visuomotor.class_prior": True,
-            "train.visuomotor.decode": "mode",
-            "train.iterations": 750,
-            "train.warmup": 50,
-            "train.visuomotor.replay_batch": 64,
-            **SHORT_EVAL,
-        },
+        R10_320_PRIOR_SHORT,
+    ),
+    "r10-320-level-short": (
+        "r10-320-prior-short with level_features (per-level logits of the cell head from the attended "
+        "image features: how high the target stands)",
+        {**R10_320_PRIOR_SHORT, "train.visuomotor.level_features": True},
     ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (

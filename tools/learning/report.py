@@ -66,11 +66,14 @@ def write_report(out_dir: Path = OUT) -> Path:
         lines += [
             "",
             "Reference, perfect grounding (`python -m bench.geometry_oracle`): the head's joints MLP fed the "
-            "TRUE target box of every sample, trained on the training backgrounds (metadata only, no images):",
+            "TRUE target box of every sample, trained on the training backgrounds (metadata only, no images). "
+            "Reach is of mean decoding (the expected joints) unless named; `level given`: the best cell of the "
+            "target's true level, what a head that knows how high the target stands gets from the same box:",
             "",
             "| head | MLP input | frame | val MSE | x const | train x const | reach | median distance | cell accuracy "
-            "| per val background (x const) | per val background (reach) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| level accuracy | reach, mode decoding | reach, level given | per val background (x const) "
+            "| per val background (reach) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for o in json.loads(oracle.read_text()):
             reach = o.get("per_background_reach_success", {})
@@ -79,7 +82,8 @@ def write_report(out_dir: Path = OUT) -> Path:
                 f"({o['steps']} steps of {o['batch']}) | {o.get('frame', 'image')} | "
                 f"{o['val_mse']:.4f} | {o['val_ratio']:.3f} | {o['train_mse'] / o['train_constant_mse']:.3f} | "
                 f"{_f(o.get('val_reach_success'), '.3f')} | {_f(o.get('val_median_distance_mm'), '.1f')} mm | "
-                f"{_f(o.get('val_cell_accuracy'), '.3f')} | "
+                f"{_f(o.get('val_cell_accuracy'), '.3f')} | {_f(o.get('val_level_accuracy'), '.3f')} | "
+                f"{_f(o.get('val_reach_success_mode'), '.3f')} | {_f(o.get('val_reach_success_level_given'), '.3f')} | "
                 + ", ".join(f"{k} {v:.3f}" for k, v in o["per_background"].items())
                 + " | "
                 + ", ".join(f"{k} {v:.2f}" for k, v in reach.items())
