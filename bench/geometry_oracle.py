@@ -91,6 +91,8 @@ def run(
     region=None,
     board=None,
     ik_grid: Path = ROOT / "data" / "ik" / "grid.parquet",
+    val_noise: float = 0.0,
+    train_noise: float = 0.0,
 ) -> dict:
     import numpy as np
     import torch
@@ -113,12 +115,18 @@ def run(
         head.set_cell_joints(torch.from_numpy(cell_joints(ik_grid, board.squares, board.levels, lower, upper)))
     grid = (board.squares, board.levels)
     ctr_idx = cell_index(torch.from_numpy(celltr), grid)
+    # box noise (input pixels, per edge): the validation boxes once, from their own seeded stream
+    bva = bva + val_noise * torch.randn(bva.shape, generator=torch.Generator().manual_seed(seed + 1))
     gtr, gva = head.geometry(btr, ctr).detach(), head.geometry(bva, cva).detach()
     opt = torch.optim.AdamW(head.parameters(), lr=lr)
     t = time.perf_counter()
     for _ in range(steps):
         idx = torch.randint(0, len(gtr), (batch,))
-        pred, logits = head.outputs(gtr[idx])
+        if train_noise:
+            feats = head.geometry(btr[idx] + train_noise * torch.randn(batch, 4), ctr[idx]).detach()
+        else:
+            feats = gtr[idx]
+        pred, logits = head.outputs(feats)
         loss = ((pred - jtr[idx]) ** 2).mean()
         if logits is not None:
             loss = loss + F.cross_entropy(logits, ctr_idx[idx])
@@ -141,6 +149,8 @@ def run(
         "steps": steps,
         "batch": batch,
         "lr": lr,
+        "val_box_noise_px": val_noise,
+        "train_box_noise_px": train_noise,
         "seconds": time.perf_counter() - t,
         "train_mse": float(err_tr.mean()),
         "train_constant_mse": const_tr,
@@ -197,6 +207,8 @@ def main() -> None:
     ap.add_argument("--heads", nargs="+", default=["regress"], choices=["regress", "cell"])
     ap.add_argument("--frame", default="image", choices=["image", "board"])
     ap.add_argument("--ik-grid", type=Path, default=ROOT / "data" / "ik" / "grid.parquet")
+    ap.add_argument("--val-box-noise", type=float, default=0.0, help="std (input px) added to each validation box edge")
+    ap.add_argument("--train-box-noise", type=float, default=0.0, help="the same, drawn anew for every training batch")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "learning" / "geometry_oracle.json")
     a = ap.parse_args()
     import torch
@@ -212,9 +224,11 @@ def main() -> None:
     if a.frame == "board":
         region = BoardRegion.from_board(params["backgrounds"]["board"], params["train"]["crop_margin"])
     size = (a.input_size[0], a.input_size[1])
+    noise = (a.val_box_noise, a.train_box_noise)
     variants = [(h, cam) for h in a.heads for cam in ((True, False) if h == "regress" else (True,))]
     rows = [
-        run(cam, a.steps, a.batch, a.lr, a.seed, a.shards, size, h, region, board, a.ik_grid) for h, cam in variants
+        run(cam, a.steps, a.batch, a.lr, a.seed, a.shards, size, h, region, board, a.ik_grid, *noise)
+        for h, cam in variants
     ]
     for r in rows:
         print(

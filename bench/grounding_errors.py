@@ -128,6 +128,19 @@ def shares(classes: Sequence[str]) -> dict[str, float]:
     return {c: counts[c] / max(1, len(classes)) for c in CLASSES}
 
 
+def box_error(rows: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """The attended box minus the target's box per edge (x1, y1, x2, y2): mean, std, median |.|."""
+    d = np.array([np.ravel(r["attended"]) - np.ravel(r["target"]) for r in rows])
+    return {k: [round(float(v), 2) for v in f(d)] for k, f in BOX_STATS.items()}
+
+
+BOX_STATS = {
+    "mean": lambda d: d.mean(0),
+    "std": lambda d: d.std(0),
+    "median_abs": lambda d: np.median(np.abs(d), 0),
+}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.grounding_errors", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
@@ -146,6 +159,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     overall = shares(every)
     per_background = {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())}
     figures = {"samples": len(rows), "all": overall, "per_background": per_background}
+    on_target = [r for r, c in zip(rows, every) if c.startswith("right block")]
+    if on_target:
+        error = box_error(on_target)
+        figures["right_block_box_error_px"] = error
+        print(
+            "attended box - target box on the right-block samples (input px, x1 y1 x2 y2): "
+            f"mean {error['mean']}, std {error['std']}, median |error| {error['median_abs']}"
+        )
     print(f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}")
     print(f"{'':32} {'all':>6} " + " ".join(f"{bg:>6}" for bg in per_background))
     for c in CLASSES:

@@ -110,6 +110,18 @@ def test_grounding_error_classes():
     assert classify(near_target, target, other[:0], (1, 2, 3), (1, 2, 3)) == CLASSES[0]  # a lone block
 
 
+def test_the_box_error_is_per_edge():
+    from bench.grounding_errors import box_error
+
+    rows = [
+        {"attended": np.array([[11.0, 10.0, 21.0, 22.0]]), "target": np.array([[10.0, 10.0, 20.0, 20.0]])},
+        {"attended": np.array([[9.0, 10.0, 19.0, 20.0]]), "target": np.array([[10.0, 10.0, 20.0, 20.0]])},
+    ]
+    e = box_error(rows)
+    assert e["mean"] == [0.0, 0.0, 0.0, 1.0] and e["std"] == [1.0, 0.0, 1.0, 1.0]
+    assert e["median_abs"] == [1.0, 0.0, 1.0, 1.0]
+
+
 def test_the_oracles_level_figures_tell_a_wrong_level_from_a_wrong_square():
     """Three samples: right cell; the right square one level too high; a wrong square at the right
     level. With the level given, the first two are right and the third stays wrong."""
