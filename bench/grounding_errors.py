@@ -131,14 +131,8 @@ def shares(classes: Sequence[str]) -> dict[str, float]:
 def box_error(rows: list[dict[str, Any]]) -> dict[str, list[float]]:
     """The attended box minus the target's box per edge (x1, y1, x2, y2): mean, std, median |.|."""
     d = np.array([np.ravel(r["attended"]) - np.ravel(r["target"]) for r in rows])
-    return {k: [round(float(v), 2) for v in f(d)] for k, f in BOX_STATS.items()}
-
-
-BOX_STATS = {
-    "mean": lambda d: d.mean(0),
-    "std": lambda d: d.std(0),
-    "median_abs": lambda d: np.median(np.abs(d), 0),
-}
+    stats = {"mean": d.mean(0), "std": d.std(0), "median_abs": np.median(np.abs(d), 0)}
+    return {k: [round(float(v), 2) for v in values] for k, values in stats.items()}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
