@@ -197,7 +197,8 @@ stages:
       - ik
     outs:
       - data/ik
-      - reports/ik.png:
+    plots:
+      - reports/ik.png:   # a plot: DVC keeps a stage with a plain uncached output out of its run cache
           cache: false
   shards:
     cmd: >-

@@ -26,6 +26,16 @@ ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned 
 PartT = TypeVar("PartT", bound="Part")
 
 
+class ConfigError(ValueError):
+    """A value, or values together, that cannot build a model: `key` as params.yaml's `train`
+    section spells it (e.g. visuomotor.reach), `reason` what is wrong."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        super().__init__(f"model config: {key}: {reason}")
+        self.key = key
+        self.reason = reason
+
+
 def rule(default: Any, spec: Spec) -> Any:
     """A field with its default and its value's rule: the core.params Spec of its params key."""
     return field(default=default, metadata={"rule": spec})
@@ -59,17 +69,17 @@ class Part:
     def key(self, name: str) -> str:
         return f"{self.SECTION}.{name}" if self.SECTION else name  # as params.yaml's `train` spells it
 
-    def fail(self, name: str, why: str) -> ValueError:
-        return ValueError(f"model config: {self.key(name)}={getattr(self, name)!r}: {why}")
+    def fail(self, name: str, why: str) -> ConfigError:
+        return ConfigError(self.key(name), f"{getattr(self, name)!r}: {why}")
 
     def validate(self) -> None:
-        """Raise ValueError naming the key when a value cannot build a model."""
+        """Raise ConfigError (a ValueError) naming the key when a value cannot build a model."""
         for name, spec in self.rules().items():
             value = getattr(self, name)
             try:
                 spec.check(list(value) if isinstance(value, tuple) else value, self.key(name))
             except ParamsError as e:
-                raise ValueError(f"model config: {e.key}: {e.reason}") from None
+                raise ConfigError(e.key, e.reason) from None
         self.check_values()
 
     def check_values(self) -> None:
@@ -212,7 +222,7 @@ class ModelConfig(Part):
             raise self.fail("pyramid_levels", "expected 3 (P3-P5) or 5 (P3-P7)")
         if len(self.anchors.sizes) != self.pyramid_levels:
             why = f"expected {self.pyramid_levels} sizes, one per pyramid level from P3"
-            raise ValueError(f"model config: anchors.sizes={self.anchors.sizes!r}: {why}")
+            raise ConfigError("anchors.sizes", f"{self.anchors.sizes!r}: {why}")
         if len(self.class_names) < 1 or len(set(self.class_names)) != len(self.class_names):
             raise self.fail("class_names", "expected distinct names")
         if self.vocab_size < 2:
@@ -385,6 +395,7 @@ def config_from_params(
 
 __all__ = [
     "ModelConfig",
+    "ConfigError",
     "config_from_params",
     "from_mapping",
     "FLAT_KEYS",

@@ -27,7 +27,6 @@ from core.crop import BoardRegion
 from core.errors import InputError
 from core.files import publish_dir
 from core.log import get_logger
-from core.params import ParamsError
 from datagen.shards.inputs import cell_joints
 from model.config import config_from_params
 from model.training.distributed import init_distributed
@@ -68,10 +67,8 @@ def run(
     )
     if rows is not None and dist.main:
         log.info(f"train.samples {settings.samples}: the first {len(rows)} of the {n_train} training samples")
-    try:  # the rules across keys (e.g. reach cell needs the camera): params.yaml's error, in one line
-        config = config_from_params(section, vocab_size=len(tokenizer), image_size=dataset.image_size, board=board)
-    except ValueError as e:
-        raise ParamsError("train", str(e)) from None
+    # the rules across keys (e.g. reach cell needs the camera) were checked with params.yaml
+    config = config_from_params(section, vocab_size=len(tokenizer), image_size=dataset.image_size, board=board)
     if tuple(dataset.class_names) != tuple(config.class_names):
         raise InputError(shard_dir / "train", "class_names", f"{dataset.class_names} differ from the model's")
     manifest = json.dumps(read_manifest(shard_dir), sort_keys=True)

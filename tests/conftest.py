@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 
 # torchvision (which loads triton's LLVM) and MuJoCo's EGL backend before any test makes a pyrender
@@ -24,13 +26,48 @@ def one_thread():
 
 
 @pytest.fixture(scope="session")
-def ci_subset(tmp_path_factory):
-    """A copy of the project after `dvc exp run` of the CI configuration (pipeline_repo.QUICK),
-    once per test process, for the modules that read it and leave it as it is (mark them
-    xdist_group "dvc", so that they share one worker's copy and DVC cache)."""
+def ci_subset(tmp_path_factory, worker_id):
+    """A copy of the project after `dvc exp run` of the CI configuration (pipeline_repo.QUICK), made
+    once per test session: the first test process to ask builds it, under a lock, and the others
+    (pytest -n) wait for it and read the same copy. Its readers leave it as it is; a test that
+    changes a project starts from pipeline_repo.copy_repo of it."""
+    import fcntl
+
     from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, shared_cache
 
-    root = make_repo(tmp_path_factory.mktemp("pipeline"))
-    shared_cache(root, tmp_path_factory)  # stages another module already ran come from the run cache
-    dvc(root, "exp", "run", *quick_args())
+    session_tmp = tmp_path_factory.getbasetemp()
+    if worker_id != "master":  # each xdist worker has its own basetemp under the session's
+        session_tmp = session_tmp.parent
+    root, done = session_tmp / "ci_subset", session_tmp / "ci_subset.done"
+    with open(session_tmp / "ci_subset.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            shutil.rmtree(root, ignore_errors=True)  # a build that failed in another process
+            root.mkdir()
+            make_repo(root)
+            shared_cache(root, session_tmp)
+            dvc(root, "exp", "run", *quick_args())
+            done.touch()
     return root
+
+
+# The readers of the CI subset that take longest, first among them (measured: the experiments study
+# ~7 min, the fresh clone ~5, the incremental tests ~3), so that the two processes end together.
+LONGEST_READERS = ("study",)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests in xdist group "ci_subset" (they build the CI subset) first, the other tests that
+    read it last, so that with pytest -n (and --no-loadscope-reorder, pyproject.toml) one process
+    builds it while the others run the rest, and no process waits for it."""
+
+    def order(item) -> int:
+        marker = item.get_closest_marker("xdist_group")
+        group = marker.args[0] if marker is not None and marker.args else None
+        if group == "ci_subset":
+            return 0
+        if "ci_subset" not in item.fixturenames:
+            return 1
+        return 2 if group in LONGEST_READERS else 3
+
+    items.sort(key=order)  # stable: the order within each part is pytest's

@@ -3,8 +3,20 @@ fields carry: each range rule is defined once, there), the optimiser and the sch
 
 from __future__ import annotations
 
-from core.params import Bool, Choice, Float, Int, Nullable, Section, Seq, Spec, Text
-from model.config import AnchorConfig, LanguageConfig, LossConfig, ModelConfig, VisuomotorConfig
+from dataclasses import asdict
+from typing import Any
+
+from core.params import Bool, Choice, Float, Int, Nullable, ParamsError, Section, Seq, Spec, Text
+from model.config import (
+    AnchorConfig,
+    BoardConfig,
+    ConfigError,
+    LanguageConfig,
+    LossConfig,
+    ModelConfig,
+    VisuomotorConfig,
+    config_from_params,
+)
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
@@ -21,8 +33,21 @@ def rules_of(rules: dict[str, Spec], *names: str) -> dict[str, Spec]:
     return {name: rules[name] for name in names}
 
 
+class TrainSection(Section):
+    """`train`'s keys, then the model config's rules across them (model.config's `check_values`, e.g.
+    reach cell needs the camera): such a pair fails in the params check, before any stage works."""
+
+    def check(self, value: Any, key: str) -> dict[str, Any]:
+        checked = super().check(value, key)
+        try:  # the values the data give the model (vocabulary, image size) have rules of their own
+            config_from_params(checked, vocab_size=2, image_size=(990, 540), board=asdict(BoardConfig()))
+        except ConfigError as e:
+            raise ParamsError(f"{key}.{e.key}", e.reason) from None
+        return checked
+
+
 SECTION: dict[str, Spec] = {
-    "train": Section(
+    "train": TrainSection(
         {
             "backbone": MODEL["backbone"],
             "pretrained": Nullable(Text()),

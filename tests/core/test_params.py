@@ -82,6 +82,10 @@ def test_params_yaml_passes_unchanged():
             "calibrate.known.K: [[1, 0, 0]] (a list): expected a list of 3",
         ),
         ("train.language.max_tokens", "x" * 5000, "(5,000 characters) (a text): expected an integer >= 1"),
+        # the model config's rules across keys, in the params check (before any stage works)
+        ("train.visuomotor.camera", False, "train.visuomotor.reach: 'cell': the cell head needs the camera"),
+        ("train.language.heads", 3, "train.language.d_model: 128: must be divisible by heads=3"),
+        ("train.anchors.sizes", [10, 20, 40, 80], "train.anchors.sizes: (10.0, 20.0, 40.0, 80.0): expected 3 sizes"),
     ],
 )
 def test_bad_values_name_the_key_the_value_and_what_was_expected(tmp_path, key, value, message):

@@ -111,7 +111,6 @@ def test_render_rerun_writes_identical_bytes(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("dvc")
 def test_a_fresh_clone_repros_the_ci_subset_identically(tmp_path, ci_subset):
     """A fresh copy of the project with its own DVC cache, `dvc repro shards` on the CI subset,
     against the session's CI-subset copy (tests/conftest.py, its own process and cache): every

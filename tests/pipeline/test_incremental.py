@@ -22,21 +22,18 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, shared_cache
+from tests.fixtures.pipeline_repo import copy_repo, dvc
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dvc")]
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("incremental")]  # one process: one copy
 
-# Two training iterations: these tests are about which stages run, not what they learn.
-FAST = ("train.iterations=2", "train.log_every=1", "train.plateau_every=2", "train.checkpoint_every=2")
 DOWNSTREAM = {"shards", "train", "evaluate"}
 
 
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory) -> Path:
-    """A project copy after a full `dvc exp run` of the quick configuration, up to date."""
-    root = make_repo(tmp_path_factory.mktemp("incremental"))
-    shared_cache(root, tmp_path_factory)
-    dvc(root, "exp", "run", *quick_args(*FAST))
+def repo(tmp_path_factory, ci_subset) -> Path:
+    """A copy of the CI subset (a full `dvc exp run` of the quick configuration, tests/conftest.py),
+    up to date, to change."""
+    root = copy_repo(ci_subset, tmp_path_factory.mktemp("incremental") / "repo")
     assert status(root) == {}
     return root
 

@@ -11,7 +11,7 @@ import yaml
 
 from tests.fixtures.pipeline_repo import dvc
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dvc")]
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ci_subset")]  # builds it (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from core.errors import InputError
-from tests.fixtures.pipeline_repo import dvc, make_repo, quick_args, run, shared_cache
+from tests.fixtures.pipeline_repo import copy_repo, dvc, quick_args, run
 from tools.experiments import (
     ABLATION_ROWS,
     EVAL_METRICS,
@@ -195,12 +195,10 @@ def test_run_queue_waits_through_a_missing_poll_and_names_failures(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """A project copy after queueing, running and tabulating the ablation (seed 0)."""
-    root = make_repo(tmp_path_factory.mktemp("experiments"))
-    shared_cache(root, tmp_path_factory)
-    # The shared upstream once, into the run cache, so that two parallel runs do not both build it.
-    dvc(root, "exp", "run", "shards", *quick_args(*FAST))
+def study(tmp_path_factory, ci_subset):
+    """A copy of the CI subset (tests/conftest.py) after queueing, running and tabulating the
+    ablation (seed 0): its upstream stages, in the run cache already, are shared by the runs."""
+    root = copy_repo(ci_subset, tmp_path_factory.mktemp("experiments") / "repo")
     cli = [sys.executable, "-m", "tools.experiments"]
     run(root, *cli, "queue", "ablation", "--seeds", "0", *quick_args(*FAST))
     queued = dvc(root, "queue", "status").stdout
@@ -212,7 +210,7 @@ def study(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("dvc")
+@pytest.mark.xdist_group("study")  # one process: one study
 def test_exp_show_lists_every_runs_params_and_metrics(study):
     exps = {e.name: e for e in parse_exp_show(json.loads(dvc(study, "exp", "show", "--json").stdout))}
     for key, _, w in ABLATION_ROWS:
@@ -225,7 +223,7 @@ def test_exp_show_lists_every_runs_params_and_metrics(study):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("dvc")
+@pytest.mark.xdist_group("study")  # one process: one study
 def test_ablation_report_has_all_four_rows_with_numbers(study):
     md = (study / "reports/ablation.md").read_text()
     assert "visuomotor.mse" in md

@@ -95,6 +95,11 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         "image features: how high the target stands)",
         {**R10_320_PRIOR_SHORT, "train.visuomotor.level_features": True},
     ),
+    "level-features": (
+        "params.yaml's recipe with level_features, the full budget (r10-320-level-short's change; a short "
+        "run's cell MLP sees 48k replay rows against the full run's 922k)",
+        {"train.visuomotor.level_features": True},
+    ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (
         "params.yaml's recipe with train.seed 1 (initial weights, sample order, dropout): beside the "
