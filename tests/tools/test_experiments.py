@@ -197,8 +197,12 @@ def test_run_queue_waits_through_a_missing_poll_and_names_failures(monkeypatch):
 @pytest.fixture(scope="module")
 def study(tmp_path_factory, ci_subset):
     """A copy of the CI subset (tests/conftest.py) after queueing, running and tabulating the
-    ablation (seed 0): its upstream stages, in the run cache already, are shared by the runs."""
+    ablation (seed 0). The CI run committed first, as a project commits its dvc.lock: each queued
+    run then finds the upstream stages up to date (without the lock, it restores all 33 from the
+    run cache, rewriting dvc.lock after each: ~1 min a run)."""
     root = copy_repo(ci_subset, tmp_path_factory.mktemp("experiments") / "repo")
+    run(root, "git", "add", "-A")
+    run(root, "git", "commit", "-qm", "the CI subset's run")
     cli = [sys.executable, "-m", "tools.experiments"]
     run(root, *cli, "queue", "ablation", "--seeds", "0", *quick_args(*FAST))
     queued = dvc(root, "queue", "status").stdout
