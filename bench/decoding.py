@@ -42,8 +42,9 @@ def decoded_copy(checkpoint: Path, decode: str, out_dir: Path) -> Path:
     return out_dir
 
 
-def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
-    """metrics.json's headline and per-background figures of `checkpoint` decoded by `decode`."""
+def evaluate_checkpoint(models: Path, max_samples: int | None) -> dict[str, Any]:
+    """metrics.json's headline and per-background figures of the model folder `models`, by the
+    evaluate stage's own code on the workspace's data (reports into a temporary folder)."""
     import pipeline.evaluate as evaluate
     from core.workspace import stage_paths
     from pipeline.params import backgrounds, ik, load_params
@@ -51,9 +52,8 @@ def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dic
     params = load_params(backgrounds.SECTION, ik.SECTION, evaluate.evaluate_params.SECTION)
     if max_samples is not None:
         params["evaluate"]["max_samples"] = max_samples
+    inputs = stage_paths("evaluate")
     with tempfile.TemporaryDirectory() as tmp:
-        models = decoded_copy(checkpoint, decode, Path(tmp) / "models")
-        inputs = stage_paths("evaluate")
         metrics = evaluate.run(
             params,
             inputs["shards"],
@@ -71,6 +71,26 @@ def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dic
     }
 
 
+def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
+    """evaluate_checkpoint of `checkpoint` decoded by `decode`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return evaluate_checkpoint(decoded_copy(checkpoint, decode, Path(tmp) / "models"), max_samples)
+
+
+def print_figures(results: dict[str, dict[str, Any]], label: str) -> None:
+    """One row per result (MSE, x constant, shuffled / model, mAP, reach, wrong object), then its
+    validation backgrounds."""
+    print(f"{label:8} {'MSE':>8} {'x const':>8} {'shuf/model':>10} {'mAP@0.5':>8} {'reach':>6} {'wrong':>6}")
+    for name, r in results.items():
+        rows = {name: r["val"], **{f"  {bg}": row for bg, row in r["val_per_background"].items()}}
+        for tag, v in rows.items():
+            print(
+                f"{tag:8} {v['mse']:8.5f} {v['mse'] / v['constant_mse']:8.2f} "
+                f"{v['shuffled_sentence_mse'] / v['mse']:10.2f} {v['map50']:8.3f} "
+                f"{v['reach_success_rate']:6.3f} {v['wrong_object_rate']:6.3f}"
+            )
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.decoding", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
@@ -80,20 +100,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = ap.parse_args(argv)
     results = {d: evaluate_with(d, a.checkpoint, a.max_samples) for d in a.decodes}
     print(f"{a.checkpoint}: {next(iter(results.values()))['val']['samples']} validation samples")
-    print(f"{'decode':8} {'MSE':>8} {'x const':>8} {'shuf/model':>10} {'mAP@0.5':>8} {'reach':>6} {'wrong':>6}")
-    for d, r in results.items():
-        v = r["val"]
-        print(
-            f"{d:8} {v['mse']:8.5f} {v['mse'] / v['constant_mse']:8.2f} "
-            f"{v['shuffled_sentence_mse'] / v['mse']:10.2f} {v['map50']:8.3f} "
-            f"{v['reach_success_rate']:6.3f} {v['wrong_object_rate']:6.3f}"
-        )
-        for bg, row in r["val_per_background"].items():
-            print(
-                f"  {bg:6} {row['mse']:8.5f} {row['mse'] / row['constant_mse']:8.2f} "
-                f"{row['shuffled_sentence_mse'] / row['mse']:10.2f} {row['map50']:8.3f} "
-                f"{row['reach_success_rate']:6.3f} {row['wrong_object_rate']:6.3f}"
-            )
+    print_figures(results, "decode")
     path = write_figures("decoding", {"checkpoint": str(a.checkpoint), "decodes": results}, a.json)
     print(f"wrote {path}")
 

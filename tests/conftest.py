@@ -51,8 +51,8 @@ def ci_subset(tmp_path_factory, worker_id):
     return root
 
 
-# The readers of the CI subset that take longest, first among them (measured: the experiments study
-# ~7 min, the fresh clone ~5, the incremental tests ~3), so that the two processes end together.
+# The readers of the CI subset that take longest, first among them (measured alone: the experiments
+# study ~5 min, the fresh clone ~5, the incremental tests ~3), so that the two processes end together.
 LONGEST_READERS = ("study",)
 
 

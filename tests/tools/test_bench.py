@@ -145,3 +145,54 @@ def test_the_oracles_level_figures_tell_a_wrong_level_from_a_wrong_square():
     assert figures["val_square_accuracy_at_right_level"] == pytest.approx(1 / 2)
     assert figures["val_cell_accuracy_level_given"] == pytest.approx(2 / 3)
     assert 0.0 <= figures["val_reach_success_mode"] <= figures["val_reach_success_level_given"] <= 1.0
+
+
+def _cell_head():
+    import torch
+
+    from model.grounding import GroundedReachHead
+
+    head = GroundedReachHead(8, 9, 8, (320, 192), (320, 192), hidden=(16,), camera=True, reach="cell")
+    head.set_cell_joints(torch.rand(512, 6, generator=torch.Generator().manual_seed(0)))
+    return head
+
+
+def test_the_refit_fits_the_cell_mlp_alone_to_its_rows():
+    """bench.cell_refit: the refit lowers the cells' cross-entropy on the rows it fits, changes only
+    the MLP and the prior's width, and is the same for the same seed."""
+    import torch
+    from torch.nn import functional as F
+
+    from bench.cell_refit import refit_cell_mlp
+
+    rows = torch.Generator().manual_seed(1)
+    geometry = torch.randn(64, 8 * 4 + 3 + 4 + 8 * 4, generator=rows)
+    cells = torch.randint(0, 512, (64,), generator=rows)
+    heads = [_cell_head(), _cell_head()]
+    heads[1].load_state_dict(heads[0].state_dict())
+    joints = heads[0].cell_joints[cells]
+    with torch.no_grad():
+        before_loss = float(F.cross_entropy(heads[0].cell_logits(geometry), cells))
+    frozen = {k: v.clone() for k, v in heads[0].state_dict().items() if not k.startswith("mlp.") and k != "log_sigma"}
+    for head in heads:
+        refit_cell_mlp(head, geometry, joints, cells, steps=200, batch=16, lr=1e-2, seed=3)
+    with torch.no_grad():
+        assert float(F.cross_entropy(heads[0].cell_logits(geometry), cells)) < before_loss / 2
+    after = heads[0].state_dict()
+    assert all(torch.equal(after[k], v) for k, v in frozen.items())
+    assert all(torch.equal(v, heads[1].state_dict()[k]) for k, v in after.items())
+
+
+def test_the_support_leaves_no_probability_outside_the_training_targets_cells():
+    import torch
+
+    from bench.cell_refit import restrict_to_support
+
+    head = _cell_head()
+    seen = torch.tensor([3, 3, 70, 511])
+    assert restrict_to_support(head, seen, 512) == 3
+    geometry = torch.randn(10, 8 * 4 + 3 + 4 + 8 * 4, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        p = head.cell_logits(geometry).softmax(1)
+    assert set(p.argmax(1).tolist()) <= {3, 70, 511}
+    assert float(p[:, [3, 70, 511]].sum(1).min()) == pytest.approx(1.0)

@@ -100,6 +100,11 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         "run's cell MLP sees 48k replay rows against the full run's 922k)",
         {"train.visuomotor.level_features": True},
     ),
+    "level-features-seed1": (
+        "level-features with train.seed 1: the second seed of the winner (beside params-seed1, the "
+        "baseline's second seed)",
+        {"train.visuomotor.level_features": True, "train.seed": 1},
+    ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (
         "params.yaml's recipe with train.seed 1 (initial weights, sample order, dropout): beside the "
