@@ -148,6 +148,11 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   log_every: 20          # dvclive points: mean of each loss over this many iterations
   workers: 1             # DataLoader processes per training process
   worker_start: spawn    # spawn|forkserver|fork: forked workers can deadlock on thread pools the parent started
+  refit:                 # (reach cell) after the last step, the cell MLP alone on the training rows' true boxes (model/training/refit.py; ~30 s)
+    steps: 2000          # batches; 0 = no refit
+    batch: 64
+    lr: 1.0e-3
+    support: true        # then no probability for the cells no training target stands in
   anchors:               # one size per pyramid level from P3 (paper: the original implementation's [30, 53, 90, 100, 150] on P3-P7)
     sizes: [10, 20, 40]      # pixels of the crop: a block is 8-17 px wide there
     ratios: [0.7, 1.0, 1.4]  # a block's box is about square (paper: [0.5, 1.0, 1.5])
@@ -168,7 +173,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     replay: 4096         # (grounded) the joints MLP also fits the true boxes of the last N training samples seen ...
     replay_batch: 256    # ... this many per step (0 replay = off)
     class_prior: true    # (grounded) the attention adds the detector's scores for the class the sentence names (off where loss.cls is 0)
-    level_features: false # (reach cell) per-level logits from the attended image features: how high the target stands (the box alone cannot tell a block on a block from one a cell further back)
+    level_features: true  # (reach cell) per-level logits from the attended image features: how high the target stands (the box alone cannot tell a block on a block from one a cell further back)
     decode: mode         # (grounded) at inference: mode = the top anchor's box and the top cell's IK joints; mean = the attention-weighted box and expected joints
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression

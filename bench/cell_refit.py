@@ -13,7 +13,10 @@ training rows' true boxes (metadata only, no images; the oracle's loss: the expe
 the cells' cross-entropy; everything else frozen), and measures it again. Then it runs the evaluate
 stage's code (`pipeline.evaluate.run`) on the checkpoint and on a copy with the refitted MLP: MSE,
 both controls, mAP, reach and wrong object, per validation background too. The detector and the
-attention are unchanged, so mAP must be too (a check that only the MLP changed).
+attention are unchanged, so mAP must be too (a check that only the MLP changed). The train stage
+makes the same refit after its last step (`train.refit`; both call `model.training.refit`): run on a
+model trained with `train.refit.steps: 0` this bench shows what the phase adds, on one trained with
+it what a further refit would.
 
 Writes reports/bench/cell_refit.json (`--json PATH` elsewhere); `--save DIR` keeps the refitted
 model folder. Validation rows are only measured, never fitted.
@@ -29,42 +32,9 @@ from typing import Any
 
 from bench.decoding import evaluate_checkpoint, print_figures
 from bench.figures import write_figures
+from model.training.refit import refit_cell_mlp, restrict_to_support
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def refit_cell_mlp(head, geometry, joints, cells, steps: int, batch: int, lr: float, seed: int) -> None:
-    """Fit `head`'s MLP and its prior's width (in place) to rows of geometry features [N, F],
-    normalised joints [N, 6] and cell indices [N]: AdamW, `steps` batches drawn with `seed`."""
-    import torch
-    from torch.nn import functional as F
-
-    params = [*head.mlp.parameters(), head.log_sigma]
-    opt = torch.optim.AdamW(params, lr=lr)
-    draw = torch.Generator().manual_seed(seed)
-    head.train()
-    for _ in range(steps):
-        idx = torch.randint(0, len(geometry), (batch,), generator=draw)
-        pred, logits = head.outputs(geometry[idx])
-        loss = ((pred - joints[idx]) ** 2).mean() + F.cross_entropy(logits, cells[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    head.eval()
-
-
-def restrict_to_support(head, cells, n_cells: int) -> int:
-    """Give the cells no training row targets no probability (their MLP output bias -1e4): a data
-    prior from the training rows, so that a box off every block cannot send the arm to a cell no
-    target ever stood in (the IK table's joints there lie outside the training range). Returns how
-    many cells keep a probability."""
-    import torch
-
-    seen = torch.bincount(cells, minlength=n_cells) > 0
-    last = head.mlp[-1]
-    with torch.no_grad():
-        last.bias.masked_fill_(~seen, -1.0e4)
-    return int(seen.sum())
 
 
 def true_box_figures(head, geometry, cells, cell_xyz, lower, upper, board) -> dict[str, float]:

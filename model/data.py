@@ -277,6 +277,37 @@ class ShardDataset(IterableDataset):
         """Select the epoch whose order the next iteration follows (also clears skip)."""
         self.epoch, self._skip = int(epoch), 0
 
+    def target_rows(self) -> dict[str, Any]:
+        """The metadata of this dataset's rows (all ranks; `rows` where given, else the split, in
+        file order) as the model sees them, no image decoded: target_box [N, 4] in the model's frame,
+        camera [N, C], joints (normalised) [N, 6], target_cell [N, 3], background_id [N]."""
+        columns = ["background_id", "target_box", "joints_norm", "target_cell"]
+        parts = []
+        for path in self.files:
+            try:
+                parts.append(pq.read_table(path, columns=columns, use_threads=False))
+            except (pa.ArrowException, OSError) as e:
+                raise InputError(path, "metadata columns", f"cannot read (corrupt shard?): {e}") from e
+        table = pa.concat_tables(parts)
+        if self._rows is not None:
+            table = table.take(pa.array(self._rows))
+        cols = {c: table.column(c).to_pylist() for c in columns}
+        W, H = self.input_size
+        resize = Crop(0.0, 0.0, W / self.image_size[0], H / self.image_size[1], (W, H))
+        boxes, cameras = [], []
+        for bg, box in zip(cols["background_id"], cols["target_box"]):
+            if bg not in self.cameras or (self.crops and bg not in self.crops):
+                raise InputError(self.shard_dir / self.split, f"background {bg!r}", "no camera in the schema metadata")
+            boxes.append(self.crops.get(bg, resize).boxes_to_crop(box)[0])
+            cameras.append(self.cameras[bg])
+        return {
+            "target_box": torch.from_numpy(np.asarray(boxes, np.float32).reshape(-1, 4)),
+            "camera": torch.from_numpy(np.asarray(cameras, np.float32)),
+            "joints": torch.tensor(cols["joints_norm"], dtype=torch.float32).reshape(-1, 6),
+            "target_cell": torch.tensor(cols["target_cell"], dtype=torch.long).reshape(-1, 3),
+            "background_id": cols["background_id"],
+        }
+
     def skip(self, n: int) -> None:
         """Resume: the next iteration leaves out the first n items of this epoch's order (this rank's)."""
         if n < 0:

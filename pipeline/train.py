@@ -4,7 +4,8 @@
     torchrun --nproc_per_node N -m pipeline.train ...   # DDP (NCCL on GPUs, gloo on CPUs)
 
 One process uses CUDA if present, else the CPU. Reads SHARDS (train split), the IK table GRID
-(the cell head's outputs) and params.yaml (`seed`, `train`); writes MODELS (model.pt: weights +
+(the cell head's outputs) and params.yaml (`seed`, `train`); after the last step a cell head's MLP is
+refitted on the training rows' true boxes (`train.refit`, model.training.refit); writes MODELS (model.pt: weights +
 config + vocabulary + class order, loadable by model.checkpoint.load; vocab.json; config.json),
 dvclive metrics and plots under LIVE, and the resume state STATE/state.pt (a persistent output,
 git-ignored and not cached: a rerun after an interruption continues from it; one for another
@@ -87,10 +88,30 @@ def run(
         cells = torch.from_numpy(table)
         if dist.main:
             log.info(f"cell head: the IK table of {ik_grid} ({len(cells)} cells) as its outputs")
+    refit_rows = None
+    if settings.refit.steps or settings.refit.support:
+        if cells is None:
+            if dist.main:
+                log.info(f"train.refit is unused: reach {config.visuomotor.reach} has no cell MLP to refit")
+        elif dist.main:
+            refit_rows = dataset.target_rows()
+            log.info(f"cell refit after the last step: the true boxes of {len(refit_rows['joints'])} training rows")
     live_work = state_dir / "live"  # dvclive logs into the resume state; live_dir is replaced only on success
     try:
         outcome = train(
-            config, tokenizer, dataset, collate, settings, models_dir, state_dir, live_work, data_id, dist, log, cells
+            config,
+            tokenizer,
+            dataset,
+            collate,
+            settings,
+            models_dir,
+            state_dir,
+            live_work,
+            data_id,
+            dist,
+            log,
+            cells,
+            refit_rows,
         )
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():

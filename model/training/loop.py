@@ -21,11 +21,13 @@ from core.log import Stopwatch, get_logger
 from core.rng import rng_for
 from model.checkpoint import model_record, save_record, unwrap
 from model.config import ModelConfig
+from model.grounding import GroundedReachHead
 from model.network import build_model, parameter_count
 from model.training.batches import Batches, to_device
 from model.training.distributed import Dist, all_mean, process_device
 from model.training.optim import make_optimizer, make_scheduler, warmup_factor
 from model.training.params import TrainParams
+from model.training.refit import refit_cell_head
 from model.training.state import STATE_FILE, read_state, save_state
 from model.vocab import Tokenizer
 
@@ -53,12 +55,13 @@ def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.Path
 
 
 def fingerprint(config: ModelConfig, settings: TrainParams, data_id: str, world: int) -> str:
-    """What a resume state must match: everything that shapes the run except its length and
-    its bookkeeping (so raising `iterations` continues a finished run)."""
+    """What a resume state must match: everything that shapes the run except its length, its
+    bookkeeping and the refit after it (so raising `iterations` continues a finished run, and
+    another `train.refit` refits the saved model without training it again)."""
     run = {
         k: v
         for k, v in asdict(settings).items()
-        if k not in ("iterations", "checkpoint_every", "log_every", "workers", "worker_start")
+        if k not in ("iterations", "checkpoint_every", "log_every", "workers", "worker_start", "refit")
     }
     text = json.dumps(
         {"model": config.to_dict(), "train": run, "data": data_id, "world": world}, sort_keys=True, default=list
@@ -102,9 +105,12 @@ def train(
     dist: Dist | None = None,
     log: Any = None,
     cell_joints: torch.Tensor | None = None,
+    refit_rows: dict[str, Any] | None = None,
 ) -> Outcome:
     """Train (or resume) and write models/. Every rank calls this with its own dataset copy.
-    `cell_joints`: the IK table (normalised joints per grid cell) that a cell head outputs."""
+    `cell_joints`: the IK table (normalised joints per grid cell) that a cell head outputs;
+    `refit_rows`: the training rows' true boxes (ShardDataset.target_rows) for the cell head's
+    refit (`settings.refit`, model.training.refit) after the last step, on the written model only."""
     log = log or get_logger(STAGE)
     d = dist or Dist()
     device = process_device(d)
@@ -268,6 +274,24 @@ def train(
         for buf in unwrap(model).buffers():
             torch.distributed.broadcast(buf, 0)
 
+    if d.main and refit_rows is not None:
+        refit_seed = int(rng_for(settings.seed, "train", "refit").integers(2**31))
+        grid = (config.board.squares, config.board.levels)
+        watch_refit = Stopwatch()
+        head = unwrap(model).visuomotor
+        if not isinstance(head, GroundedReachHead):  # pipeline.train builds refit rows for the cell head only
+            raise TypeError(f"the cell refit needs the grounded cell head, not {type(head).__name__}")
+        fit = refit_cell_head(head, refit_rows, grid, settings.refit, refit_seed)
+        log.info(
+            f"cell refit: {settings.refit.steps} steps of {settings.refit.batch} of the {fit.rows} training rows' "
+            f"true boxes at lr {settings.refit.lr:g} in {watch_refit.seconds:.1f} s: loss {fit.loss_before:.4f} -> "
+            f"{fit.loss_after:.4f}, cell accuracy {fit.cell_accuracy_before:.4f} -> {fit.cell_accuracy_after:.4f}"
+            + (f"; {fit.support_cells} cells of training targets keep a probability" if fit.support_cells else "")
+        )
+        if live is not None:
+            for key in ("loss_before", "loss_after", "cell_accuracy_before", "cell_accuracy_after"):
+                live.log_metric(f"train/refit/{key}", getattr(fit, key), plot=False)
+            live.make_summary()
     if d.main:
         write_models(models_dir, model, config, tokenizer, step, settings, d, joint_limits(dataset))
         if live is not None:

@@ -6,6 +6,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from model.training.refit import RefitParams
+
 
 @dataclass(frozen=True)
 class TrainParams:
@@ -31,6 +33,7 @@ class TrainParams:
     worker_start: str
     pretrained: str | None
     samples: int  # train on the first N rows of the train split only (0 = all)
+    refit: RefitParams  # the cell head's last phase (model.training.refit)
 
     @classmethod
     def from_params(cls, train: Mapping[str, Any]) -> TrainParams:
@@ -57,4 +60,10 @@ class TrainParams:
             worker_start=str(train["worker_start"]),
             pretrained=train["pretrained"] or None,
             samples=int(train["samples"]),
+            refit=RefitParams(
+                steps=int(train["refit"]["steps"]),
+                batch=int(train["refit"]["batch"]),
+                lr=float(train["refit"]["lr"]),
+                support=bool(train["refit"]["support"]),
+            ),
         )

@@ -39,7 +39,7 @@ class TrainSection(Section):
 
     def check(self, value: Any, key: str) -> dict[str, Any]:
         checked = super().check(value, key)
-        try:  # the values the data give the model (vocabulary, image size) have rules of their own
+        try:  # the data give the model its vocabulary, image size and board: stand-ins here, checked when they come
             config_from_params(checked, vocab_size=2, image_size=(990, 540), board=asdict(BoardConfig()))
         except ConfigError as e:
             raise ParamsError(f"{key}.{e.key}", e.reason) from None
@@ -79,6 +79,9 @@ SECTION: dict[str, Spec] = {
             "log_every": Int(lo=1),
             "workers": Int(lo=0),
             "worker_start": Choice(WORKER_STARTS),
+            "refit": Section(
+                {"steps": Int(lo=0), "batch": Int(lo=1), "lr": Float(lo=0, lo_open=True), "support": Bool()}
+            ),
             "anchors": Section({**rules_of(ANCHORS, "sizes", "ratios", "scales"), "scale_with_input": Bool()}),
             "language": Section(rules_of(LANGUAGE, "max_tokens", "d_model", "heads", "layers", "ff_dim", "dropout")),
             "visuomotor": Section(

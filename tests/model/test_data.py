@@ -216,3 +216,22 @@ def test_truncated_or_corrupt_shard_names_the_file(shard_dir: Path, tmp_path: Pa
         ShardDataset(d, "train")
     with pytest.raises(InputError, match="no 'test' split"):
         shards_contract.shard_files(shard_dir, "test")
+
+
+@pytest.mark.parametrize("frame", ["image", "board"])
+def test_target_rows_are_the_items_metadata_without_their_images(shard_dir: Path, frame: str) -> None:
+    """ShardDataset.target_rows (the cell refit's rows): each row's target box, camera, joints and
+    cell as the item of the same sample gives them, in file order; `rows` keeps its subset."""
+    from core.crop import BoardRegion
+    from tests.fixtures.project import PARAMS
+
+    crop = BoardRegion.from_board(PARAMS["backgrounds"]["board"], 0.015) if frame == "board" else None
+    subset = [7, 2, 11]
+    for rows in (None, subset):
+        ds = ShardDataset(shard_dir, "train", input_size=(248, 136), rows=rows, crop=crop)
+        items = list(ds)  # no shuffle: the rows in file order (or in `rows`' order)
+        got = ds.target_rows()
+        assert len(got["joints"]) == len(items) == (19 if rows is None else 3)
+        for key in ("target_box", "camera", "joints", "target_cell"):
+            assert torch.equal(got[key], torch.stack([it[key] for it in items])), key
+        assert got["background_id"] == [it["background_id"] for it in items]

@@ -315,6 +315,7 @@ def test_stage_on_real_shards(tmp_path, monkeypatch):
                 "fpn_channels": 32,
                 "language": {"max_tokens": 8, "d_model": 16, "heads": 2, "layers": 1, "ff_dim": 32},
                 "visuomotor": {"hidden": [32, 32], "replay": 64, "replay_batch": 8},
+                "refit": {"steps": 40, "batch": 8},
             },
         ),
     }
@@ -337,6 +338,20 @@ def test_stage_on_real_shards(tmp_path, monkeypatch):
     assert lo[0] > JOINT_LOWER[0]
     published = {p: p.read_bytes() for p in (tmp_path / "live").rglob("*") if p.is_file()}
     assert any(p.name == "cell.tsv" for p in published)  # params.yaml's cell head logs its loss
+    summary = json.loads((tmp_path / "live" / "metrics.json").read_text())["train"]["refit"]
+    assert summary["loss_after"] < summary["loss_before"]
+
+    # another refit resumes the finished run (no step trained again) and changes only the cell MLP
+    # and its prior's width; the first refit again gives the first model's bytes
+    refitted = (tmp_path / "models" / "model.pt").read_bytes()
+    plain = {**params, "train": merged(params["train"], {"refit": {"steps": 0, "support": False}})}
+    out = run(plain, dirs["out"], tmp_path / "plain", tmp_path / "state", tmp_path / "l3", dirs["ik"] / "grid.parquet")
+    assert out.resumed_from == 3 and out.step == 3
+    a, b = model.state_dict(), load(tmp_path / "plain").state_dict()
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.startswith("visuomotor.mlp.") or k == "visuomotor.log_sigma" for k in changed)
+    run(params, dirs["out"], tmp_path / "again", tmp_path / "state", tmp_path / "l4", dirs["ik"] / "grid.parquet")
+    assert (tmp_path / "again" / "model.pt").read_bytes() == refitted
 
     # a new run that fails mid-training (here: its third batch) leaves the published curves as they were
     import model.training.loop as loop

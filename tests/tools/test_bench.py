@@ -158,12 +158,12 @@ def _cell_head():
 
 
 def test_the_refit_fits_the_cell_mlp_alone_to_its_rows():
-    """bench.cell_refit: the refit lowers the cells' cross-entropy on the rows it fits, changes only
-    the MLP and the prior's width, and is the same for the same seed."""
+    """model.training.refit (train.refit, bench.cell_refit): the refit lowers the cells' cross-entropy
+    on the rows it fits, changes only the MLP and the prior's width, and is the same for the same seed."""
     import torch
     from torch.nn import functional as F
 
-    from bench.cell_refit import refit_cell_mlp
+    from model.training.refit import refit_cell_mlp
 
     rows = torch.Generator().manual_seed(1)
     geometry = torch.randn(64, 8 * 4 + 3 + 4 + 8 * 4, generator=rows)
@@ -186,7 +186,7 @@ def test_the_refit_fits_the_cell_mlp_alone_to_its_rows():
 def test_the_support_leaves_no_probability_outside_the_training_targets_cells():
     import torch
 
-    from bench.cell_refit import restrict_to_support
+    from model.training.refit import restrict_to_support
 
     head = _cell_head()
     seen = torch.tensor([3, 3, 70, 511])

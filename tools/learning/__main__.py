@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("list")
     r = sub.add_parser("run")
     r.add_argument("recipes", nargs="+")
+    r.add_argument("--resume-from", help="start from this recorded run's resume state (one recipe only)")
     rec = sub.add_parser("record")
     rec.add_argument("name")
     rec.add_argument("--what", default="params.yaml as it is, through `dvc repro` (the README's first command)")
@@ -36,8 +37,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{k}: {what}\n    {json.dumps(ov)}")
         elif a.cmd == "run":
             base = load_all_params()
+            if a.resume_from and len(a.recipes) != 1:
+                ap.error("--resume-from takes one recipe")
             for name in a.recipes:
-                log.info("wrote %s", run_recipe(name, base))
+                log.info("wrote %s", run_recipe(name, base, a.resume_from))
             log.info("wrote %s", write_report())
         elif a.cmd == "record":
             log.info(

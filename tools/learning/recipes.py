@@ -58,6 +58,7 @@ R10_320_PRIOR_SHORT: dict[str, Any] = {
     "train.visuomotor.replay_batch": 64,
     **SHORT_EVAL,
 }
+NO_REFIT = {"train.refit.steps": 0, "train.refit.support": False}  # the runs recorded before train.refit
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     "r18-384-short": (
         "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
@@ -97,19 +98,36 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "level-features": (
         "params.yaml's recipe with level_features, the full budget (r10-320-level-short's change; a short "
-        "run's cell MLP sees 48k replay rows against the full run's 922k)",
-        {"train.visuomotor.level_features": True},
+        "run's cell MLP sees 48k replay rows against the full run's 922k); no cell refit",
+        {"train.visuomotor.level_features": True, **NO_REFIT},
     ),
     "level-features-seed1": (
         "level-features with train.seed 1: the second seed of the winner (beside params-seed1, the "
-        "baseline's second seed)",
-        {"train.visuomotor.level_features": True, "train.seed": 1},
+        "baseline's second seed); no cell refit",
+        {"train.visuomotor.level_features": True, "train.seed": 1, **NO_REFIT},
+    ),
+    "refit-seed1": (
+        "params.yaml's recipe (level_features + the cell refit, cpu-profile-v4) with train.seed 1: the "
+        "second seed of the winner",
+        {"train.seed": 1},
+    ),
+    "paper-head": (
+        "params.yaml's recipe with the paper's visuomotor head (visual + semantic nodes of every anchor, "
+        "900-900 sigmoid MLP regressing the joints, no grounding, no camera) at the winner's budget",
+        {
+            "train.visuomotor.fusion": "paper",
+            "train.visuomotor.reach": "regress",
+            "train.visuomotor.level_features": False,
+            "train.visuomotor.camera": False,
+            "train.visuomotor.hidden": [900, 900],
+            "train.loss.ground": 0.0,
+        },
     ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (
-        "params.yaml's recipe with train.seed 1 (initial weights, sample order, dropout): beside the "
-        "README's run (seed 0), the spread of two seeds",
-        {"train.seed": 1},
+        "cpu-profile-v3's recipe (no level_features, no cell refit) with train.seed 1 (initial weights, "
+        "sample order, dropout): beside that run (seed 0), the spread of two seeds",
+        {"train.seed": 1, "train.visuomotor.level_features": False, **NO_REFIT},
     ),
     "fit500": (
         "params.yaml's recipe on the first 500 training samples only (the fitting milestone; reach etc. of "

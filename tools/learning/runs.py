@@ -99,8 +99,11 @@ def cpu_name() -> str:
     return f"{model} ({torch.backends.cpu.get_cpu_capability()}, {os.cpu_count()} cores)"
 
 
-def run_recipe(name: str, base: Mapping[str, Any]) -> Path:
-    """Train and evaluate one recipe on the workspace's shards; record it."""
+def run_recipe(name: str, base: Mapping[str, Any], resume_from: str | None = None) -> Path:
+    """Train and evaluate one recipe on the workspace's shards; record it. `resume_from`: start
+    from that recorded run's resume state (the train stage resumes where its fingerprint matches,
+    e.g. the same training with another `train.refit`, or the run itself after an interruption);
+    the row's train wall time adds that run's."""
     from pipeline import evaluate, train
 
     if name not in RECIPES:
@@ -108,8 +111,18 @@ def run_recipe(name: str, base: Mapping[str, Any]) -> Path:
     what, overrides = RECIPES[name]
     params = apply_overrides(base, overrides)
     work = WORK / name
-    shutil.rmtree(work, ignore_errors=True)
     models, state, live, reports = work / "models", work / "state", work / "live", work / "reports"
+    earlier = None
+    if resume_from is not None:
+        source = WORK / resume_from / "state"
+        if not (source / "state.pt").is_file():
+            raise InputError(source, "state.pt", f"no resume state of {resume_from!r} to start from")
+        earlier = json.loads((OUT / resume_from / "summary.json").read_text()) if resume_from != name else None
+        if resume_from != name:
+            shutil.rmtree(work, ignore_errors=True)
+            shutil.copytree(source, state)
+    else:
+        shutil.rmtree(work, ignore_errors=True)
     t = Stopwatch()
     inputs = stage_paths("train")  # the workspace's data, as dvc.yaml gives it to the stages
     out = train.run(params, inputs["shards"], models, state, live, inputs["ik_grid"])
@@ -118,5 +131,12 @@ def run_recipe(name: str, base: Mapping[str, Any]) -> Path:
     inputs = stage_paths("evaluate")
     evaluate.run(params, inputs["shards"], models, inputs["etr"], inputs["ik"], inputs["calibration"], reports)
     eval_s = t.seconds
-    get_logger(TOOL).info("%s: %d iterations in %.0f s, evaluated in %.0f s", name, out.step, train_s, eval_s)
+    log = get_logger(TOOL)
+    log.info(
+        "%s: %d iterations (resumed from %d) in %.0f s, evaluated in %.0f s",
+        *(name, out.step, out.resumed_from, train_s, eval_s),
+    )
+    if earlier is not None and out.resumed_from:
+        train_s += float(earlier.get("train_seconds") or 0.0)
+        what = f"{what} (resumed from {resume_from}'s state at step {out.resumed_from}: its train wall time included)"
     return record(name, what, overrides, params, models, live, reports, train_s, eval_s)
