@@ -3,13 +3,12 @@
     python -m pipeline.train --shards SHARDS --ik-grid GRID --models MODELS --state STATE --live LIVE
     torchrun --nproc_per_node N -m pipeline.train ...   # DDP (NCCL on GPUs, gloo on CPUs)
 
-One process uses CUDA if present, else the CPU. Reads SHARDS (train split), the IK table GRID
-(the cell head's outputs) and params.yaml (`seed`, `train`); after the last step a cell head's MLP is
-refitted on the training rows' true boxes (`train.refit`, model.training.refit); writes MODELS (model.pt: weights +
-config + vocabulary + class order, loadable by model.checkpoint.load; vocab.json; config.json),
-dvclive metrics and plots under LIVE, and the resume state STATE/state.pt (a persistent output,
-git-ignored and not cached: a rerun after an interruption continues from it; one for another
-configuration is replaced).
+One process uses CUDA if present, else the CPU. Reads SHARDS (train split), the IK table GRID (the cell head's
+outputs) and params.yaml (`seed`, `train`); after the last step a cell head's MLP is refitted on the training rows'
+true boxes (`train.refit`, model.training.refit); writes MODELS (model.pt: weights + config + vocabulary + class
+order, loadable by model.checkpoint.load; vocab.json; config.json), dvclive metrics and plots under LIVE, and the
+resume state STATE/state.pt (a persistent output, git-ignored and not cached: a rerun after an interruption
+continues from it; one for another configuration is replaced).
 """
 
 from __future__ import annotations
@@ -82,43 +81,26 @@ def run(
         )
     cells = None
     if config.visuomotor.reach == "cell":
-        table = cell_joints(
-            ik_grid, config.board.squares, config.board.levels, dataset.joint_lower, dataset.joint_upper
-        )
-        cells = torch.from_numpy(table)
+        grid = (config.board.squares, config.board.levels)
+        cells = torch.from_numpy(cell_joints(ik_grid, *grid, dataset.joint_lower, dataset.joint_upper))
         if dist.main:
             log.info(f"cell head: the IK table of {ik_grid} ({len(cells)} cells) as its outputs")
-    refit_rows = None
-    if settings.refit.steps or settings.refit.support:
-        if cells is None:
-            if dist.main:
-                log.info(f"train.refit is unused: reach {config.visuomotor.reach} has no cell MLP to refit")
-        elif dist.main:
-            refit_rows = dataset.target_rows()
-            log.info(f"cell refit after the last step: the true boxes of {len(refit_rows['joints'])} training rows")
-    live_work = state_dir / "live"  # dvclive logs into the resume state; live_dir is replaced only on success
+    refit_on = bool(settings.refit.steps or settings.refit.support)
+    refit = dataset.target_rows() if refit_on and cells is not None and dist.main else None
+    if refit_on and dist.main:
+        note = f"on the true boxes of {len(refit['joints'])} training rows" if refit else "unused: no cell MLP to refit"
+        log.info(f"train.refit after the last step: {note} (reach {config.visuomotor.reach})")
+    work = state_dir / "live"  # dvclive logs into the resume state; live_dir is replaced only on success
     try:
         outcome = train(
-            config,
-            tokenizer,
-            dataset,
-            collate,
-            settings,
-            models_dir,
-            state_dir,
-            live_work,
-            data_id,
-            dist,
-            log,
-            cells,
-            refit_rows,
+            config, tokenizer, dataset, collate, settings, models_dir, state_dir, work, data_id, dist, log, cells, refit
         )
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
     if dist.main:
-        publish_dir(live_work, live_dir)
-        log.info(f"published the training curves of {live_work} to {live_dir}")
+        publish_dir(work, live_dir)
+        log.info(f"published the training curves of {work} to {live_dir}")
     return outcome
 
 

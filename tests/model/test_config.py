@@ -89,7 +89,11 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     train, board = PARAMS["train"], PARAMS["backgrounds"]["board"]
     cfg = from_params()
     flat = cfg.to_dict()
-    assert list(flat) == TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
+    assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
+    assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
+    # an added key is written where it differs from its default: params.yaml sets level_features
+    assert [key for key in flat if key in ADDED_KEYS] == ["level_features"]
+    assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
         value = dotted(train, where)
         assert flat[key] == value and type(flat[key]) is type(value), key

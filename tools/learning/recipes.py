@@ -11,7 +11,14 @@ from core.errors import InputError
 
 SHORT_EVAL = {"evaluate.max_samples": 600, "evaluate.train_samples": 300}  # the short probes' evaluation
 # Recipes recorded before the class prior and mode decoding (issue 19, second session) keep them off
-PRE_PRIOR: dict[str, Any] = {"train.visuomotor.class_prior": False, "train.visuomotor.decode": "mean"}
+NO_REFIT = {"train.refit.steps": 0, "train.refit.support": False}  # the runs recorded before train.refit
+# the head of the runs recorded before the class prior (and so before level_features and the refit)
+PRE_PRIOR: dict[str, Any] = {
+    "train.visuomotor.class_prior": False,
+    "train.visuomotor.decode": "mean",
+    "train.visuomotor.level_features": False,
+    **NO_REFIT,
+}
 # The CPU profile before issue 19 (landed at ef8b601): the whole image at 496 x 272, P3-P7 with the
 # paper's anchors scaled, FPN 128, 4-layer heads, batch 2, the grounded head regressing the joints.
 CPU_V1: dict[str, Any] = {
@@ -29,6 +36,7 @@ CPU_V1: dict[str, Any] = {
     "train.optimizer.lr": 2.0e-4,
     "train.warmup": 200,
     "train.visuomotor.reach": "regress",
+    "train.visuomotor.level_features": False,
     **PRE_PRIOR,
 }
 # name -> (what changes against params.yaml, overrides as dotted keys)
@@ -58,7 +66,6 @@ R10_320_PRIOR_SHORT: dict[str, Any] = {
     "train.visuomotor.replay_batch": 64,
     **SHORT_EVAL,
 }
-NO_REFIT = {"train.refit.steps": 0, "train.refit.support": False}  # the runs recorded before train.refit
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     "r18-384-short": (
         "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
@@ -66,7 +73,14 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "r10-320-regress-short": (
         "r10-320-short with the grounded head regressing the joints (reach: regress) instead of the cell head",
-        {**R10_320, "train.visuomotor.reach": "regress", "train.iterations": 750, "train.warmup": 50, **SHORT_EVAL},
+        {
+            **R10_320,
+            "train.visuomotor.reach": "regress",
+            "train.visuomotor.level_features": False,
+            "train.iterations": 750,
+            "train.warmup": 50,
+            **SHORT_EVAL,
+        },
     ),
     "r10-320-paper-head-short": (
         "r10-320-short with the paper's visuomotor head (visual + semantic nodes, 900-900 sigmoid MLP, "
@@ -75,6 +89,7 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
             **R10_320,
             "train.visuomotor.fusion": "paper",
             "train.visuomotor.reach": "regress",
+            "train.visuomotor.level_features": False,
             "train.visuomotor.camera": False,
             "train.visuomotor.hidden": [900, 900],
             "train.loss.ground": 0.0,
