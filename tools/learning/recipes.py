@@ -66,6 +66,15 @@ R10_320_PRIOR_SHORT: dict[str, Any] = {
     "train.visuomotor.replay_batch": 64,
     **SHORT_EVAL,
 }
+# the paper's visuomotor head: visual + semantic nodes of every anchor, a 900-900 sigmoid MLP regressing the joints
+PAPER_HEAD: dict[str, Any] = {
+    "train.visuomotor.fusion": "paper",
+    "train.visuomotor.reach": "regress",
+    "train.visuomotor.level_features": False,
+    "train.visuomotor.camera": False,
+    "train.visuomotor.hidden": [900, 900],
+    "train.loss.ground": 0.0,
+}
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     "r18-384-short": (
         "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
@@ -87,12 +96,7 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         "no grounding, no camera)",
         {
             **R10_320,
-            "train.visuomotor.fusion": "paper",
-            "train.visuomotor.reach": "regress",
-            "train.visuomotor.level_features": False,
-            "train.visuomotor.camera": False,
-            "train.visuomotor.hidden": [900, 900],
-            "train.loss.ground": 0.0,
+            **PAPER_HEAD,
             "train.iterations": 750,
             "train.warmup": 50,
             **SHORT_EVAL,
@@ -129,14 +133,7 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     "paper-head": (
         "params.yaml's recipe with the paper's visuomotor head (visual + semantic nodes of every anchor, "
         "900-900 sigmoid MLP regressing the joints, no grounding, no camera) at the winner's budget",
-        {
-            "train.visuomotor.fusion": "paper",
-            "train.visuomotor.reach": "regress",
-            "train.visuomotor.level_features": False,
-            "train.visuomotor.camera": False,
-            "train.visuomotor.hidden": [900, 900],
-            "train.loss.ground": 0.0,
-        },
+        PAPER_HEAD,
     ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (
