@@ -131,8 +131,9 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
   input_size: [320, 192] # [width, height] the model sees: the crop's size (paper: the whole image at [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
-  iterations: 3600       # ~49 min here, 28,800 images (paper: 32000)
+  iterations: 5400       # ~49 min on an AVX-512 EPYC in bf16, 43,200 images = 1.44 epochs (paper: 32000)
   batch_size: 8          # per process (paper: 1)
+  precision: auto       # training steps' convolutions (backbone, FPN, detection heads): bf16 autocast or fp32; auto = bf16 where the CPU has AVX512_BF16/AMX or the GPU bf16, else fp32 (emulated bf16 is ~11 x slower); evaluation runs fp32
   samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)
   seed: 0                # initial weights and data order; the paper's three repetitions are seeds 0, 1, 2
   loss: {reg: 1.0, cls: 1.0, vis: 1.0, ground: 1.0}   # l1 SL1 + l2 FL + l3 MSE (+ grounding, fusion grounded); 0 turns a task off

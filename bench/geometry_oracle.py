@@ -33,37 +33,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load(shard_dir: Path, split: str, input_size: tuple[int, int], region=None):
+    """(target boxes, cameras, normalised joints, background ids, the cameras' image size, target
+    cells) of a split's rows in the model's frame: ShardDataset.target_rows, the train stage's reader."""
     import numpy as np
-    import pandas as pd
-    import pyarrow.parquet as pq
-    import torch
 
-    from core.crop import Crop, board_crop
-    from core.shards import shard_files, shard_metadata
-    from model.data import camera_vector
+    from model.data import ShardDataset
 
-    md = shard_metadata(shard_dir)
-    W, H = md["image_size"]
-    if region is not None:
-        crops = {bg: board_crop(c, (W, H), region, input_size) for bg, c in md["cameras"].items()}
-        cams = {bg: camera_vector(crops[bg].camera(c)) for bg, c in md["cameras"].items()}
-    else:
-        resize = Crop(0.0, 0.0, input_size[0] / W, input_size[1] / H, input_size)
-        crops = {bg: resize for bg in md["cameras"]}
-        cams = {bg: camera_vector(c) for bg, c in md["cameras"].items()}
-    cols = ["background_id", "target_box", "joints_norm", "joints", "target_cell"]
-    df = pd.concat(
-        [pq.read_table(f, columns=cols).to_pandas() for f in shard_files(shard_dir, split)], ignore_index=True
-    )
-    box = torch.tensor(
-        np.stack([crops[b].boxes_to_crop(t)[0] for b, t in zip(df["background_id"], df["target_box"])]),
-        dtype=torch.float32,
-    )
-    cam = torch.from_numpy(np.stack([cams[b] for b in df["background_id"]]))
-    joints = torch.tensor(np.stack(df["joints_norm"].map(np.asarray)), dtype=torch.float32)
-    cells = np.stack(df["target_cell"].map(np.asarray)).astype(int)
-    image_size = input_size if region is not None else (W, H)
-    return box, cam, joints, df["background_id"].to_numpy(), image_size, cells
+    data = ShardDataset(shard_dir, split, input_size=input_size, crop=region)
+    rows = data.target_rows()
+    image_size = data.input_size if region is not None else data.image_size
+    background = np.asarray(rows["background_id"])
+    return rows["target_box"], rows["camera"], rows["joints"], background, image_size, rows["target_cell"].numpy()
 
 
 def reach(joints_norm, cells, lower, upper, board):

@@ -6,8 +6,9 @@ torchvision RetinaNet with the same backbone, anchors and input size, measured i
     python -m bench.train_step --profiles cpu-v1 params   # the train stage's own loop on data/shards
 
 --profiles: each profile (`params` = params.yaml; any other name = a recipe of tools.learning,
-e.g. `cpu-v1`, the CPU profile before issue 19) trains with the train stage's own code (loader,
-crop, losses, grounding, replay, optimiser) on the workspace's shards in a subprocess, for
+e.g. `cpu-v1`, the CPU profile before issue 19; `fp32-short`, params.yaml with float32
+convolutions) trains with the train stage's own code (loader, crop, losses, grounding, replay,
+optimiser) on the workspace's shards in a subprocess, for
 --warmup + --reps iterations, `--rounds` times in turn (A B A B: drift falls on both alike);
 images/s = batch x timed iterations / their wall time, from the loop's per-step clock.
 
@@ -154,6 +155,8 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
         t = Path(tmp)
         inputs = stage_paths("train")  # the workspace's data set, as dvc.yaml gives it to the stage
         out = train.run(params, inputs["shards"], t / "models", t / "state", t / "live", inputs["ik_grid"])
+    from model.training.precision import resolve_precision
+
     times = out.step_times
     sec = (times[-1] - times[warmup - 1]) / reps if warmup else (times[-1] - times[0]) / max(1, len(times) - 1)
     tr = params["train"]
@@ -166,6 +169,7 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
         "fpn_channels": tr["fpn_channels"],
         "head_depth": tr["head_depth"],
         "reach": tr["visuomotor"]["reach"],
+        "precision": resolve_precision(tr["precision"], torch.device("cpu")),
         "sec_per_step": sec,
         "images_per_s": tr["batch_size"] / sec,
         "peak_rss_GiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2**30,
@@ -195,7 +199,8 @@ def run_profiles(a: argparse.Namespace) -> None:
             print(f"  round {r + 1} {p:<10} {row['sec_per_step']:.3f} s/step  {row['images_per_s']:.2f} images/s")
     base = statistics.median(x["images_per_s"] for x in runs[a.profiles[0]])
     rows = []
-    print(f"{'profile':<10}{'batch':>6}{'input':>10}{'frame':>7}{'s/step':>9}{'img/s':>8}{'x ' + a.profiles[0]:>10}")
+    head = f"{'profile':<10}{'batch':>6}{'input':>10}{'frame':>7}{'conv':>6}{'s/step':>9}{'img/s':>8}"
+    print(head + f"{'x ' + a.profiles[0]:>10}")
     for p in a.profiles:
         r0 = runs[p][0]
         ips = statistics.median(x["images_per_s"] for x in runs[p])
@@ -209,7 +214,7 @@ def run_profiles(a: argparse.Namespace) -> None:
         rows.append(row)
         size = "x".join(map(str, r0["input_size"]))
         print(
-            f"{p:<10}{r0['batch']:>6}{size:>10}{r0['frame']:>7}{row['sec_per_step']:>9.3f}{ips:>8.2f}"
+            f"{p:<10}{r0['batch']:>6}{size:>10}{r0['frame']:>7}{r0['precision']:>6}{row['sec_per_step']:>9.3f}{ips:>8.2f}"
             f"{ips / base:>9.2f}x"
         )
     figures = {

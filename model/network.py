@@ -4,6 +4,7 @@ the visuomotor head, in one forward pass."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -76,6 +77,8 @@ class VisuomotorRetinaNet(RetinaNet):
         self.input_size = (w, h)
         self.class_names = tuple(class_names) if class_names is not None else None
         self.set_loss_weights(loss_weights)
+        # training steps only (model.training.precision): evaluation and prediction run in float32
+        self.train_autocast: torch.dtype | None = None
 
     def set_loss_weights(self, weights: LossWeights) -> None:
         """Set the task weights; heads of tasks with weight 0 stop receiving gradients."""
@@ -88,6 +91,16 @@ class VisuomotorRetinaNet(RetinaNet):
         self.head.classification_head.requires_grad_(weights.cls > 0)
         self.language.requires_grad_(weights.vis > 0)
         self.visuomotor.requires_grad_(weights.vis > 0)
+
+    def convolutions(self) -> contextlib.AbstractContextManager:
+        """Autocast to `train_autocast` around the backbone, FPN and detection heads in training
+        (their outputs return to float32: losses, grounding and the visuomotor head stay float32)."""
+        if not self.training or self.train_autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.backbone_device_type(), dtype=self.train_autocast)
+
+    def backbone_device_type(self) -> str:
+        return next(self.backbone.parameters()).device.type
 
     def match(self, targets: list[dict[str, Tensor]], anchors: list[Tensor]) -> list[Tensor]:
         """Anchor -> ground-truth index (-1 background, -2 ignored), torchvision's matcher."""
@@ -172,16 +185,18 @@ class VisuomotorRetinaNet(RetinaNet):
             token_mask = tokens != 0
         original_sizes = [(int(img.shape[-2]), int(img.shape[-1])) for img in images]
         image_list, targets = self.transform(list(images), targets if self.training else None)
-        features = list(self.backbone(image_list.tensors).values())
+        with self.convolutions():
+            features = [f.float() for f in self.backbone(image_list.tensors).values()]
         anchors = self.anchor_generator(image_list, features) if (detect or (reach and self.grounded)) else None
 
         if self.training:
             losses: dict[str, Tensor] = {}
             outputs: dict[str, Tensor] = {}
-            if w.cls > 0:
-                outputs["cls_logits"] = self.head.classification_head(features)
-            if w.reg > 0:
-                outputs["bbox_regression"] = self.head.regression_head(features)
+            with self.convolutions():
+                if w.cls > 0:
+                    outputs["cls_logits"] = self.head.classification_head(features).float()
+                if w.reg > 0:
+                    outputs["bbox_regression"] = self.head.regression_head(features).float()
             if detect:
                 assert anchors is not None  # computed whenever detect
                 matched = self.match(targets, anchors)

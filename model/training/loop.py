@@ -7,7 +7,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,7 @@ from model.training.batches import Batches, to_device
 from model.training.distributed import Dist, all_mean, process_device
 from model.training.optim import make_optimizer, make_scheduler, warmup_factor
 from model.training.params import TrainParams
+from model.training.precision import autocast_dtype, resolve_precision
 from model.training.refit import refit_cell_head
 from model.training.state import STATE_FILE, read_state, save_state
 from model.vocab import Tokenizer
@@ -118,6 +119,8 @@ def train(
     seed = int(rng_for(settings.seed, "train", "init").integers(2**31))
     torch.manual_seed(seed)
     model = build_model(config, settings.pretrained).to(device)
+    settings = replace(settings, precision=resolve_precision(settings.precision, device))
+    model.train_autocast = autocast_dtype(settings.precision)
     if config.visuomotor.reach == "cell":
         if cell_joints is None:
             raise ValueError("a cell head needs the IK table (cell_joints)")
@@ -127,7 +130,7 @@ def train(
             f"model: {config.backbone} at {config.input_size[0]}x{config.input_size[1]}, fusion "
             f"{config.visuomotor.fusion}, {parameter_count(model) / 1e6:.1f}M parameters "
             f"(visuomotor head {parameter_count(model.visuomotor) / 1e6:.1f}M), device {device}, "
-            f"{d.world} process(es)"
+            f"{d.world} process(es); training convolutions in {settings.precision}"
         )
         if settings.pretrained:
             log.info(f"backbone weights from {settings.pretrained}")

@@ -20,6 +20,7 @@ from model.config import (
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
+PRECISIONS = ("auto", "fp32", "bf16")  # model.training.precision (a test pins them equal)
 WORKER_STARTS = ("spawn", "forkserver", "fork")
 FRAMES = ("image", "board")  # what the model sees: the whole image, or its board crop (core.crop)
 MODEL = ModelConfig.rules()
@@ -56,6 +57,7 @@ SECTION: dict[str, Spec] = {
             **rules_of(MODEL, "crop_margin", "input_size", "size_divisible"),
             "iterations": Int(lo=1),
             "batch_size": Int(lo=1),
+            "precision": Choice(PRECISIONS),
             "samples": Int(lo=0),
             "seed": Int(lo=0),
             "loss": Section(rules_of(LOSS, "reg", "cls", "vis", "ground")),

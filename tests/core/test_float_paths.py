@@ -23,7 +23,11 @@ print(np.linalg.solve(a @ a.T + np.eye(96), a @ b).tobytes().hex())
 
 
 def probe(**env: str) -> str:
-    clean = {k: v for k, v in os.environ.items() if not k.startswith(("OPENBLAS", "OPENCV_CPU", floatpaths.OPT_OUT))}
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("OPENBLAS", "OPENCV_CPU", "NPY_DISABLE", floatpaths.OPT_OUT))
+    }
     out = subprocess.run(
         [sys.executable, "-c", PROBE], cwd=ROOT, env={**clean, **env}, capture_output=True, text=True, check=True
     )
@@ -36,6 +40,10 @@ def test_the_pinned_environment_follows_the_cpu_flags() -> None:
     assert avx2 == {"OPENBLAS_CORETYPE": "Haswell", "OPENBLAS_NUM_THREADS": "1"}
     avx512 = floatpaths.pinned_environment({"avx", "avx2", "fma", "avx512f", "avx512_vnni"})
     assert avx512["OPENCV_CPU_DISABLE"] == "AVX512-SKX,AVX512-CLX"
+    assert avx512["NPY_DISABLE_CPU_FEATURES"] == "X86_V4"
+    assert "NPY_DISABLE_CPU_FEATURES" not in avx2
+    icl = floatpaths.pinned_environment({"avx2", "fma", "avx512f", "avx512_vbmi2"})
+    assert icl["NPY_DISABLE_CPU_FEATURES"] == "X86_V4 AVX512_ICL"
     env: dict[str, str] = {floatpaths.OPT_OUT: "1"}
     assert floatpaths.pin(env, {"avx2", "fma"}) == {} and "OPENBLAS_CORETYPE" not in env
     env = {"OPENBLAS_CORETYPE": "Nehalem"}
@@ -50,3 +58,31 @@ def test_other_blas_kernels_give_the_same_bytes_once_pinned() -> None:
     assert probe(OPENBLAS_CORETYPE="Sandybridge", OPENBLAS_NUM_THREADS="2") == here
     # the control: unpinned, the other kernels do round differently (else this test proves nothing)
     assert probe(OPENBLAS_CORETYPE="Nehalem", **{floatpaths.OPT_OUT: "1"}) != here
+
+
+NUMPY_PROBE = """
+import pipeline  # pins the float path before numpy loads
+import numpy as np
+x = np.random.default_rng(0).normal(size=4096) * 10
+print(b"".join(f(x).tobytes() for f in (np.sin, np.cos, np.exp, np.log1p, np.tanh)).hex())
+"""
+
+
+@pytest.mark.skipif("avx512f" not in floatpaths.cpu_flags(), reason="needs a CPU with AVX-512")
+def test_numpy_rounds_as_on_avx2_once_pinned() -> None:
+    """On an AVX-512 CPU numpy's float64 transcendentals take its AVX2 kernels once pinned: the
+    bytes of a process told to use no target past AVX2 (NPY_DISABLE_CPU_FEATURES=X86_V4, set by
+    hand with the pin off), and other bytes than unpinned (the control)."""
+
+    def run(**env: str) -> str:
+        clean = {k: v for k, v in os.environ.items() if not k.startswith(("NPY_DISABLE", floatpaths.OPT_OUT))}
+        out = subprocess.run(
+            [sys.executable, "-c", NUMPY_PROBE], cwd=ROOT, env={**clean, **env}, capture_output=True, text=True
+        )
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    pinned = run()
+    native = {floatpaths.OPT_OUT: "1"}
+    assert pinned == run(**native, NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR")
+    assert pinned != run(**native)

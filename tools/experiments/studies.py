@@ -44,6 +44,7 @@ PAPER_PROFILE: dict[str, str] = {
     "train.input_size": "[990,540]",
     "train.iterations": "32000",
     "train.batch_size": "1",
+    "train.precision": "fp32",
     "train.optimizer.name": "adam",
     "train.optimizer.lr": "1e-05",
     "train.optimizer.eps": "1e-09",

@@ -75,7 +75,7 @@ PAPER_HEAD: dict[str, Any] = {
     "train.visuomotor.hidden": [900, 900],
     "train.loss.ground": 0.0,
 }
-RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
+RECORDED: dict[str, tuple[str, dict[str, Any]]] = {
     "r18-384-short": (
         "board crop 384 x 224, resnet18, FPN 96, 2-layer heads, P3-P5, batch 8, cell head; 330 iterations (~10 min)",
         {**R18_384, "train.iterations": 330, "train.warmup": 50, "train.visuomotor.replay_batch": 64, **SHORT_EVAL},
@@ -130,21 +130,11 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         "second seed of the winner",
         {"train.seed": 1},
     ),
-    "paper-head": (
-        "params.yaml's recipe with the paper's visuomotor head (visual + semantic nodes of every anchor, "
-        "900-900 sigmoid MLP regressing the joints, no grounding, no camera) at the winner's budget",
-        PAPER_HEAD,
-    ),
     "cpu-v1": ("the CPU profile before issue 19 (whole image, batch 2, regression head)", CPU_V1),
     "params-seed1": (
         "cpu-profile-v3's recipe (no level_features, no cell refit) with train.seed 1 (initial weights, "
         "sample order, dropout): beside that run (seed 0), the spread of two seeds",
         {"train.seed": 1, "train.visuomotor.level_features": False, **NO_REFIT},
-    ),
-    "fit500": (
-        "params.yaml's recipe on the first 500 training samples only (the fitting milestone; reach etc. of "
-        "the `train` columns are on those 500)",
-        {"train.samples": 500},
     ),
     "grounded-camera-1000": (
         "the CPU profile before issue 19 (cpu-v1), 1000 iterations (13 min)",
@@ -198,6 +188,47 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
             "train.smooth_l1_beta": 1.0,
             **SHORT_EVAL,
         },
+    ),
+}
+
+# Recipes recorded before train.precision (issue 19, sixth session) rerun as recorded: float32
+# convolutions, and params.yaml's 3,600 iterations of then where a recipe sets none of its own.
+BEFORE_PRECISION: dict[str, Any] = {"train.precision": "fp32", "train.iterations": 3600}
+# Short probes of the precision (params.yaml's recipe otherwise): the same 750 iterations each
+PRECISION_SHORT: dict[str, Any] = {"train.iterations": 750, "train.warmup": 50, **SHORT_EVAL}
+RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
+    **{name: (what, {**BEFORE_PRECISION, **overrides}) for name, (what, overrides) in RECORDED.items()},
+    "fp32-short": (
+        "params.yaml's recipe with float32 convolutions, 750 iterations: the control of bf16-short",
+        {**PRECISION_SHORT, "train.precision": "fp32"},
+    ),
+    "bf16-short": (
+        "params.yaml's recipe with the backbone, FPN and detection heads in bfloat16 autocast, 750 iterations",
+        {**PRECISION_SHORT, "train.precision": "bf16"},
+    ),
+    "bf16-b16-short": (
+        "bf16-short with batch 16 at about its wall time (400 iterations, 6,400 images): fewer, larger steps",
+        {
+            **PRECISION_SHORT,
+            "train.precision": "bf16",
+            "train.batch_size": 16,
+            "train.iterations": 400,
+            "train.warmup": 27,
+        },
+    ),
+    "paper-head": (
+        "params.yaml's recipe with the paper's visuomotor head (visual + semantic nodes of every anchor, "
+        "900-900 sigmoid MLP regressing the joints, no grounding, no camera) at the winner's budget",
+        PAPER_HEAD,
+    ),
+    "fit500": (
+        "params.yaml's recipe on the first 500 training samples only (the fitting milestone; reach etc. of "
+        "the `train` columns are on those 500)",
+        {"train.samples": 500},
+    ),
+    "seed1": (
+        "params.yaml's recipe with train.seed 1: the second seed of the winner",
+        {"train.seed": 1},
     ),
 }
 
