@@ -34,7 +34,7 @@ class TrainParams:
     pretrained: str | None
     samples: int  # train on the first N rows of the train split only (0 = all)
     refit: RefitParams  # the cell head's last phase (model.training.refit)
-    precision: str = "fp32"  # auto | fp32 | bf16 (model.training.precision); the loop stores the resolved one
+    precision: str  # auto | fp32 | bf16 (model.training.precision); the loop stores the resolved one
 
     @classmethod
     def from_params(cls, train: Mapping[str, Any]) -> TrainParams:
