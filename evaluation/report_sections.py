@@ -320,6 +320,15 @@ def reach_section(metrics: Mapping[str, Any], tables: Mapping[str, Any], figures
         f"Check of the geometry: the ground-truth angles reach {format_number(reach['oracle_success_rate'])} "
         f"(mean distance {format_number(1000 * reach['oracle_mean_distance_m'], '.2f')} mm).</p>"
     )
+    kinds = reach.get("wrong_object_kinds")
+    if kinds:
+        text += (
+            "<p>Where the arm went instead (shares of all samples): "
+            f"a block on the target's own square, above or below it (the level is wrong) "
+            f"{format_number(kinds['same_stack'])}; a block elsewhere of the target's class (the sentence's "
+            f"relation is misread) {format_number(kinds['same_class'])}; a block elsewhere of another class "
+            f"{format_number(kinds['other_class'])}.</p>"
+        )
     by_class = html_table(
         ["blocks of the target's class", "samples", "success", "wrong object", "mean distance (mm)"],
         [

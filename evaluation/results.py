@@ -21,6 +21,8 @@ from model.metrics import (
     reach_metrics,
     reach_samples,
     visuomotor_metrics,
+    wrong_object_kinds,
+    wrong_object_rates,
 )
 
 
@@ -81,6 +83,8 @@ def compute_results(
     same_class = np.array([sum(c == t for c in cl) for cl, t in zip(meta["classes"], meta["target_class"])])
     rs = reach_samples(grasp, targets_board, centres, tindex, radius)
     reach = reach_metrics(rs, same_class, radius)
+    wrong_kinds = wrong_object_kinds(rs, cells, list(meta["classes"]), tindex)
+    reach["wrong_object_kinds"] = wrong_object_rates(wrong_kinds)
     q_true = np.stack(meta["joints"].map(np.asarray)).astype(float)
     oracle = reach_samples(np.asarray(fk_board(q_true)).reshape(-1, 3), targets_board, centres, tindex, radius)
     reach["oracle_mean_distance_m"] = float(oracle.distance_m.mean())
@@ -203,6 +207,7 @@ def compute_results(
             "distance_m": rs.distance_m,
             "success": rs.success,
             "wrong_object": rs.wrong_object,
+            "wrong_object_kind": wrong_kinds,
             "detections": [len(d["boxes"]) for d in inf.detections],
             **{f"pred_{j}": inf.joints[:, k] for k, j in enumerate(joint_names)},
             **{f"true_{j}": true[:, k] for k, j in enumerate(joint_names)},
@@ -312,6 +317,7 @@ def split_summary(res: Results) -> dict[str, Any]:
         "shuffled_sentence_mse": m["controls"]["shuffled_sentence_mse"],
         "reach_success_rate": m["reach"]["success_rate"],
         "wrong_object_rate": m["reach"]["wrong_object_rate"],
+        "wrong_object_kinds": m["reach"]["wrong_object_kinds"],
     }
 
 

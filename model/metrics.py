@@ -326,6 +326,7 @@ class ReachSample:
     success: np.ndarray  # distance within the radius
     wrong_object: np.ndarray  # the block nearest the grasp site is not the target
     nearest_distance_m: np.ndarray
+    nearest_index: np.ndarray  # row of the block nearest the grasp site in its sample's blocks
 
 
 def reach_samples(
@@ -340,6 +341,7 @@ def reach_samples(
     dist = np.linalg.norm(grasp - target, axis=1)
     wrong = np.zeros(len(grasp), bool)
     nearest = np.zeros(len(grasp))
+    nearest_index = np.zeros(len(grasp), int)
     for i, (g, b, t) in enumerate(zip(grasp, blocks, target_index)):
         b = np.asarray(b, float).reshape(-1, 3)
         if not 0 <= t < len(b):
@@ -351,7 +353,42 @@ def reach_samples(
         k = int(np.argmin(d))
         wrong[i] = k != t
         nearest[i] = d[k]
-    return ReachSample(dist, dist <= radius_m, wrong, nearest)
+        nearest_index[i] = k
+    return ReachSample(dist, dist <= radius_m, wrong, nearest, nearest_index)
+
+
+WRONG_OBJECT_KINDS = ("same_stack", "same_class", "other_class")
+
+
+def wrong_object_kinds(
+    r: ReachSample, cells: Sequence[np.ndarray], classes: Sequence[Sequence[str]], target_index: Sequence[int]
+) -> np.ndarray:
+    """Per sample, which block the arm went to instead of the target ('' where it is the target):
+    same_stack: a block on the target's square (above or below it: the level is wrong);
+    same_class: one elsewhere of the target's class (the sentence's relation is misread);
+    other_class: one elsewhere of another class. cells[i]: sample i's block cells [n_i, 3]
+    (x, y, level); classes[i] their class names, in the rows of reach_samples' blocks."""
+    if not len(cells) == len(classes) == len(target_index) == len(r.wrong_object):
+        raise ValueError("cells, classes and target_index need one entry per sample")
+    kinds = np.full(len(r.wrong_object), "", dtype=object)
+    for i in map(int, np.flatnonzero(r.wrong_object)):
+        c, t, k = np.asarray(cells[i]).reshape(-1, 3), int(target_index[i]), int(r.nearest_index[i])
+        if len(c) != len(classes[i]) or not 0 <= k < len(c):
+            raise ValueError(f"sample {i}: {len(c)} cells, {len(classes[i])} classes, nearest block {k}")
+        if tuple(c[k, :2]) == tuple(c[t, :2]):
+            kinds[i] = "same_stack"
+        elif classes[i][k] == classes[i][t]:
+            kinds[i] = "same_class"
+        else:
+            kinds[i] = "other_class"
+    return kinds
+
+
+def wrong_object_rates(kinds: np.ndarray) -> dict[str, float]:
+    """The share of all samples of each kind of wrong_object_kinds (they sum to the wrong-object rate)."""
+    if len(kinds) == 0:
+        raise ValueError("no samples")
+    return {k: float(np.mean(kinds == k)) for k in WRONG_OBJECT_KINDS}
 
 
 def reach_metrics(

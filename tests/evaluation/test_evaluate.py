@@ -73,6 +73,9 @@ def test_metrics_json_has_every_figure(built):
     assert m["reach"]["radius_m"] == pytest.approx(board_params()["block_size"] / 2)
     # the fixture's grid joints are not IK solutions: the oracle check is computed, not assumed
     assert m["reach"]["oracle_mean_distance_m"] > 0
+    kinds = m["reach"]["wrong_object_kinds"]
+    assert set(kinds) == {"same_stack", "same_class", "other_class"}
+    assert sum(kinds.values()) == pytest.approx(m["reach"]["wrong_object_rate"])
     assert m["context"]["checkpoint_step"] == 5
 
 
@@ -239,6 +242,8 @@ def test_perfect_predictions(built):
     assert m["detection"]["map50"] == 1.0
     assert m["visuomotor"]["mse"] == 0.0 and m["controls"]["shuffled_sentence_mse"] == 0.0
     assert m["reach"]["success_rate"] == 1.0 and m["reach"]["wrong_object_rate"] == 0.0
+    assert set(m["reach"]["wrong_object_kinds"].values()) == {0.0}
+    assert set(res.tables["predictions"]["wrong_object_kind"]) == {""}
     assert m["bias"]["pearson_r"] is None and "constant" in m["bias"]["note"]
     safe = json_safe(m)
     json.dumps(safe, allow_nan=False)

@@ -16,6 +16,7 @@ from model.batch import collate
 from model.config import ModelConfig
 from model.data import ShardDataset, sentences
 from model.training import train
+from model.training.precision import resolve_precision
 from model.vocab import Tokenizer
 from tests.fixtures.evaluate import make_inputs
 from tests.fixtures.project import train_params
@@ -60,9 +61,13 @@ def predict_joints(model: torch.nn.Module, batch: dict, tokens: torch.Tensor, ma
     return jp.numpy()
 
 
-def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "auto"])
+def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path, precision: str) -> None:
     """10 training samples: 5 layouts x 2 sentences; where a layout's two sentences name different
-    blocks, the image is the same and only the sentence tells the target."""
+    blocks, the image is the same and only the sentence tells the target. Both training precisions:
+    float32, and params.yaml's `auto` where it picks bf16 (a CPU with AVX512_BF16 or AMX)."""
+    if precision == "auto" and resolve_precision("auto", torch.device("cpu")) == "fp32":
+        pytest.skip("train.precision auto is fp32 on this CPU: the fp32 case is the same run")
     dirs = make_inputs(tmp_path, distinct_targets=True)
     tok = Tokenizer.build(sentences(dirs["shards"], "train"))
     n = 10
@@ -84,6 +89,7 @@ def test_the_recipe_fits_a_handful_of_samples(tmp_path: Path) -> None:
         checkpoint_every=1000,
         log_every=20,
         workers=0,
+        precision=precision,
     )
     out = train(cfg, tok, ds, collate, settings, tmp_path / "models", tmp_path / "state", tmp_path / "live", "fixture")
     curve = (tmp_path / "live" / "plots" / "metrics" / "train" / "loss" / "cls.tsv").read_text().splitlines()[1:]

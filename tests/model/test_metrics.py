@@ -17,6 +17,8 @@ from model.metrics import (
     reach_samples,
     visuomotor_metrics,
     voc_ap,
+    wrong_object_kinds,
+    wrong_object_rates,
 )
 from tests.fixtures.project import BOARD
 
@@ -214,6 +216,32 @@ def test_reach_from_known_angles():
     assert m["by_same_class_blocks"][2]["wrong_object_rate"] == 1.0
     with pytest.raises(ValueError):
         reach_samples(g[:1], targets[:1], [np.zeros((1, 3))], [3], radius)
+
+
+def test_wrong_object_kinds_name_the_block_the_arm_went_to():
+    sq = BOARD.square_size
+    # per sample: block centres (board frame) and cells; the grasp lands on one block
+    cells = [
+        np.array([[2, 3, 0], [2, 3, 1], [5, 5, 0]]),  # target on top (row 1); the arm goes to the one below it
+        np.array([[1, 1, 0], [6, 6, 0], [4, 4, 0]]),  # target row 0; the arm goes to row 1, of its class
+        np.array([[1, 1, 0], [6, 6, 0]]),  # target row 0; the arm goes to row 1, another class
+        np.array([[1, 1, 0], [6, 6, 0]]),  # the arm goes to the target
+    ]
+    classes = [["cube_red", "cube_red", "cube_blue"]] * 2 + [["cube_red", "cube_blue"]] * 2
+    target = [1, 0, 0, 0]
+    centres = [BOARD.cell_centre(c[:, 0], c[:, 1], c[:, 2]) for c in cells]
+    went_to = [0, 1, 1, 0]
+    grasp = np.stack([centres[i][k] + [0.001, 0.0, 0.0] for i, k in enumerate(went_to)])
+    targets = np.stack([centres[i][t] for i, t in enumerate(target)])
+    r = reach_samples(grasp, targets, centres, target, sq / 2)
+    assert r.nearest_index.tolist() == went_to
+    kinds = wrong_object_kinds(r, cells, classes, target)
+    assert kinds.tolist() == ["same_stack", "same_class", "other_class", ""]
+    rates = wrong_object_rates(kinds)
+    assert rates == {"same_stack": 0.25, "same_class": 0.25, "other_class": 0.25}
+    assert sum(rates.values()) == pytest.approx(float(r.wrong_object.mean()))
+    with pytest.raises(ValueError, match="one entry per sample"):
+        wrong_object_kinds(r, cells[:3], classes, target)
 
 
 def test_cell_grid_orientation():

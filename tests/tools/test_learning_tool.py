@@ -37,11 +37,27 @@ def test_the_report_gives_images_seen_and_images_per_second(tmp_path: Path) -> N
         run = tmp_path / name
         run.mkdir()
         val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
-        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
+        kinds = {"same_stack": 0.25, "same_class": 0.125, "other_class": 0.125} if name == "a" else None
+        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5, "wrong_object_kinds": kinds}}
         summary = dict(recipe=name, what="w", step=step, train={"batch_size": batch}, train_seconds=secs)
         (run / "summary.json").write_text(json.dumps({**summary, "figures": figures, "cpu": "X (AVX2, 2 cores)"}))
     text = learning.write_report(tmp_path).read_text()
     row_a = next(line for line in text.splitlines() if line.startswith("| a |"))
     assert "| 800 | 10.00 |" in row_a and "X (AVX2, 2 cores)" in row_a
+    assert "| 0.500 | 0.250 / 0.125 / 0.125 |" in row_a  # wrong object and where the arm went
     row_b = next(line for line in text.splitlines() if line.startswith("| b |"))
     assert "| 100 | 1.00 |" in row_b
+    assert "| 0.500 | – |" in row_b  # recorded before wrong_object_kinds existed
+
+
+def test_every_recipe_gets_its_own_curve_style() -> None:
+    from tools.learning.report import recipe_styles
+
+    styles = recipe_styles(len(learning.RECIPES))
+    assert len(set(styles)) == len(learning.RECIPES)
+    many = recipe_styles(240)
+    assert len(set(many)) == 240
+    # neighbours in the list differ in hue (the old tab20 gave two shades of one hue side by side)
+    assert all(a[0] != b[0] for a, b in zip(many, many[1:]))
+    with pytest.raises(ValueError, match="241 recipes"):
+        recipe_styles(241)

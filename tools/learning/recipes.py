@@ -226,6 +226,11 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         "the `train` columns are on those 500)",
         {"train.samples": 500},
     ),
+    "fit500-short": (
+        "fit500 for 1,500 iterations (24 passes over the 500 samples): the fitting milestone as a shorter run "
+        "(~36 min: each 62-step epoch starts a new loader worker)",
+        {"train.samples": 500, "train.iterations": 1500},
+    ),
     "seed1": (
         "params.yaml's recipe with train.seed 1: the second seed of the winner",
         {"train.seed": 1},

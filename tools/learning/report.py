@@ -40,12 +40,15 @@ def write_report(out_dir: Path = OUT) -> Path:
         "MSE on joints min/max-normalised over the training split (the original code's; comparable with the "
         "paper's 0.0347). x const = MSE / constant predictor's; shuffled / model = MSE with every sentence "
         "replaced by another sample's, over the model's own (1 = the sentence is ignored). "
+        "Wrong obj. split by where the arm went instead (shares of all samples): a block on the target's own "
+        "square (stack: the level is wrong), one elsewhere of the target's class (class: the sentence's relation "
+        "misread), one of another class (other). "
         "Wall times on the 2-core CPU of this machine, shared with other work while measured.",
         "",
         "| recipe | what changed | iterations | images seen | images/s | train wall | CPU | val samples | val MSE "
-        "| x const | shuffled / model | mAP@0.5 | reach | wrong obj. | train MSE | train x const "
-        "| train shuffled / model | train mAP |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| x const | shuffled / model | mAP@0.5 | reach | wrong obj. | stack / class / other | train MSE "
+        "| train x const | train shuffled / model | train mAP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         v, t = r["figures"]["val"], r["figures"].get("train", {})
@@ -57,7 +60,8 @@ def write_report(out_dir: Path = OUT) -> Path:
             f"{'–' if wall is None else f'{wall / 60:.1f} min'} | {r.get('cpu', '–')} | "
             f"{v['samples']} | {_f(v['mse'])} | {_ratio(v['mse'], v['constant_mse'])} | "
             f"{_ratio(v['shuffled_sentence_mse'], v['mse'])} | {_f(v['map50'], '.3f')} | "
-            f"{_f(v['reach_success_rate'], '.3f')} | {_f(v['wrong_object_rate'], '.3f')} | {_f(t.get('mse'))} | "
+            f"{_f(v['reach_success_rate'], '.3f')} | {_f(v['wrong_object_rate'], '.3f')} | {_kinds(v)} | "
+            f"{_f(t.get('mse'))} | "
             f"{_ratio(t.get('mse'), t.get('constant_mse'))} | {_ratio(t.get('shuffled_sentence_mse'), t.get('mse'))} | "
             f"{_f(t.get('map50'), '.3f')} |"
         )
@@ -128,6 +132,34 @@ def write_report(out_dir: Path = OUT) -> Path:
     return path
 
 
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = ("", "o", "s", "^", "x", "d")
+
+
+def recipe_styles(n: int) -> list[tuple[str, str, str]]:
+    """n distinct (colour, line style, marker) triples: tab10's ten well-separated hues, then the
+    same hues dashed, dotted, dash-dotted, then with markers (tab20's light and dark shade of one
+    hue read as one recipe)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    tab10 = plt.get_cmap("tab10")
+    hues = [to_hex(tab10(i)) for i in range(10)]
+    per_marker = len(hues) * len(LINE_STYLES)
+    if n > per_marker * len(MARKERS):
+        raise ValueError(f"{n} recipes: the curves tell at most {per_marker * len(MARKERS)} apart")
+    return [
+        (hues[i % len(hues)], LINE_STYLES[(i % per_marker) // len(hues)], MARKERS[i // per_marker]) for i in range(n)
+    ]
+
+
+def _kinds(figures: dict[str, Any]) -> str:
+    """The wrong-object rate split by where the arm went (evaluate's wrong_object_kinds), or a dash
+    for runs recorded before it existed."""
+    k = figures.get("wrong_object_kinds")
+    return "–" if not k else " / ".join(f"{k[name]:.3f}" for name in ("same_stack", "same_class", "other_class"))
+
+
 def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
     """Training losses (dvclive means) of every run: one panel per loss."""
     import matplotlib
@@ -137,16 +169,17 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
 
     keys = ("vis", "cell", "ground", "cls", "reg")
     fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6))
-    cmap = plt.get_cmap("tab20")
     drawn = False
     handles: dict[str, Any] = {}
-    for i, r in enumerate(runs):  # a recipe keeps its colour in every panel
-        colour = cmap(i % cmap.N)
+    for r, (colour, dashes, marker) in zip(runs, recipe_styles(len(runs))):  # one style per recipe, every panel
         for ax, k in zip(axes, keys):
             tsv = OUT / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
             if tsv.exists():
                 df = pd.read_csv(tsv, sep="\t")
-                (line,) = ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2, color=colour)
+                (line,) = ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2, color=colour, ls=dashes)
+                if marker:
+                    line.set_marker(marker)
+                    line.set_markevery(0.1)
                 handles.setdefault(r["recipe"], line)
                 drawn = True
     titles = {"vis": "joints MSE", "cell": "cell cross-entropy", "ground": "grounding loss"}

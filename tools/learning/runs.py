@@ -34,6 +34,7 @@ def headline(metrics: Mapping[str, Any]) -> dict[str, Any]:
             "shuffled_sentence_mse": ctl["shuffled_sentence_mse"],
             "reach_success_rate": metrics["reach"]["success_rate"],
             "wrong_object_rate": metrics["reach"]["wrong_object_rate"],
+            "wrong_object_kinds": metrics["reach"].get("wrong_object_kinds"),
         }
     }
     if metrics.get("train_split"):
