@@ -15,7 +15,8 @@ sample falls in one class:
 - `other block`: the attended box overlaps another block of the scene better than the target;
 - `no block`: it overlaps no block by IoU >= 0.5.
 
-Prints the share of each class, per validation background too, and writes them to
+Prints the share of each class, per validation background too, and by the target's level (the
+cell right; the square right but the level too low or too high), and writes them to
 reports/bench/grounding_errors.json (`--json PATH` elsewhere). Tells a grounding error (which block)
 from a geometry error (which cell of the right block), the two causes of a missed reach.
 """
@@ -135,6 +136,23 @@ def box_error(rows: list[dict[str, Any]]) -> dict[str, list[float]]:
     return {k: [round(float(v), 2) for v in values] for k, values in stats.items()}
 
 
+def by_target_level(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The argmax cell against the target's level (z): per target level, the samples, the share
+    whose cell is right, and, where the square is right and the level is not, how often the level
+    is too low or too high (an underestimated stack reads as `too_low`)."""
+    out: dict[str, Any] = {}
+    for z in sorted({int(r["true_cell"][2]) for r in rows}):
+        at = [r for r in rows if int(r["true_cell"][2]) == z]
+        square = [r for r in at if tuple(r["cell"][:2]) == tuple(r["true_cell"][:2])]
+        out[str(z)] = {
+            "samples": len(at),
+            "cell_right": sum(tuple(r["cell"]) == tuple(r["true_cell"]) for r in at) / len(at),
+            "square_right_level_too_low": sum(r["cell"][2] < z for r in square) / len(at),
+            "square_right_level_too_high": sum(r["cell"][2] > z for r in square) / len(at),
+        }
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.grounding_errors", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "models")
@@ -166,6 +184,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     for c in CLASSES:
         cols = " ".join(f"{v[c]:6.3f}" for v in per_background.values())
         print(f"{c:32} {overall[c]:6.3f} {cols}")
+    levels = by_target_level(rows)
+    figures["by_target_level"] = levels
+    print("by the target's level (z): samples, cell right, square right but level too low / too high")
+    for z, v in levels.items():
+        print(
+            f"  z {z}: {v['samples']:5d}  {v['cell_right']:.3f}  "
+            f"{v['square_right_level_too_low']:.3f} / {v['square_right_level_too_high']:.3f}"
+        )
     path = write_figures("grounding_errors", figures, a.json)
     print(f"wrote {path}")
 

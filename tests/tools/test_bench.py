@@ -110,6 +110,27 @@ def test_grounding_error_classes():
     assert classify(near_target, target, other[:0], (1, 2, 3), (1, 2, 3)) == CLASSES[0]  # a lone block
 
 
+def test_the_level_breakdown_tells_too_low_from_too_high():
+    from bench.grounding_errors import by_target_level
+
+    rows = [
+        {"cell": (1, 2, 0), "true_cell": (1, 2, 1)},  # too low: the stack under the target missed
+        {"cell": (1, 2, 1), "true_cell": (1, 2, 1)},
+        {"cell": (3, 2, 2), "true_cell": (1, 2, 1)},  # another square: neither
+        {"cell": (1, 2, 2), "true_cell": (1, 2, 1)},  # too high
+        {"cell": (0, 0, 0), "true_cell": (0, 0, 0)},
+    ]
+    levels = by_target_level(rows)
+    assert levels["0"] == {
+        "samples": 1,
+        "cell_right": 1.0,
+        "square_right_level_too_low": 0.0,
+        "square_right_level_too_high": 0.0,
+    }
+    assert levels["1"]["samples"] == 4 and levels["1"]["cell_right"] == 0.25
+    assert levels["1"]["square_right_level_too_low"] == 0.25 and levels["1"]["square_right_level_too_high"] == 0.25
+
+
 def test_the_box_error_is_per_edge():
     from bench.grounding_errors import box_error
 

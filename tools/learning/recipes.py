@@ -227,9 +227,10 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         {"train.samples": 500},
     ),
     "fit500-short": (
-        "fit500 for 1,500 iterations (24 passes over the 500 samples): the fitting milestone as a shorter run "
-        "(~36 min: each 62-step epoch starts a new loader worker)",
-        {"train.samples": 500, "train.iterations": 1500},
+        "fit500 for 1,500 iterations (24 passes over the 500 samples): the fitting milestone as a shorter run; "
+        "images decoded in the training process (workers 0), as a loader worker started for each 62-step "
+        "epoch would double the wall time",
+        {"train.samples": 500, "train.iterations": 1500, "train.workers": 0},
     ),
     "seed1": (
         "params.yaml's recipe with train.seed 1: the second seed of the winner",
