@@ -25,13 +25,14 @@ model folder. Validation rows are only measured, never fitted.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from bench.decoding import evaluate_checkpoint, print_figures
-from bench.figures import write_figures
+from bench.figures import run_cli, write_figures
 from model.training.refit import refit_cell_mlp, restrict_to_support
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -142,4 +143,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

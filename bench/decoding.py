@@ -17,12 +17,13 @@ under both, so mAP is too (a check that only the decoding changed).
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench.figures import write_figures
+from bench.figures import run_cli, write_figures
 from model.config import DECODES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,4 +107,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

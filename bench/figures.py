@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import sys
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -31,3 +32,16 @@ def write_figures(name: str, figures: dict[str, Any], path: str | os.PathLike | 
     out = Path(path) if path is not None else REPORT_DIR / f"{name}.json"
     write_json(out, {"bench": name, "context": context(), "figures": figures})
     return out
+
+
+def run_cli(main: Callable[[], None]) -> int:
+    """Run a bench's main: an InputError (a missing or unreadable checkpoint, shards) becomes one
+    line on stderr naming the file, the item and the reason, and exit status 1, not a traceback."""
+    from core.errors import InputError
+
+    try:
+        main()
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0

@@ -24,6 +24,7 @@ from a geometry error (which cell of the right block), the two causes of a misse
 from __future__ import annotations
 
 import argparse
+import sys
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.figures import write_figures
+from bench.figures import run_cli, write_figures
 
 ROOT = Path(__file__).resolve().parents[1]
 CLASSES = (
@@ -197,4 +198,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

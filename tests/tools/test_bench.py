@@ -110,6 +110,31 @@ def test_grounding_error_classes():
     assert classify(near_target, target, other[:0], (1, 2, 3), (1, 2, 3)) == CLASSES[0]  # a lone block
 
 
+def test_a_bench_names_a_bad_input_in_one_line(capsys):
+    from bench.figures import run_cli
+    from core.errors import InputError
+
+    def main() -> None:
+        raise InputError("/nowhere/models", "checkpoint", "cannot read")
+
+    assert run_cli(main) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "/nowhere/models" in err and "Traceback" not in err
+    assert run_cli(lambda: None) == 0
+
+
+def test_a_missing_checkpoint_ends_grounding_errors_without_a_traceback(tmp_path):
+    missing = tmp_path / "models"
+    out = subprocess.run(
+        [sys.executable, "-m", "bench.grounding_errors", "--checkpoint", str(missing), "--max-samples", "4"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 1
+    assert str(missing) in out.stderr and "Traceback" not in out.stderr
+
+
 def test_the_level_breakdown_tells_too_low_from_too_high():
     from bench.grounding_errors import by_target_level
 
