@@ -11,6 +11,7 @@ import pandas as pd
 
 from core.errors import InputError
 from core.files import write_text
+from model.metrics import WRONG_OBJECT_KINDS
 from tools.learning.runs import OUT
 
 
@@ -157,7 +158,7 @@ def _kinds(figures: dict[str, Any]) -> str:
     """The wrong-object rate split by where the arm went (evaluate's wrong_object_kinds), or a dash
     for runs recorded before it existed."""
     k = figures.get("wrong_object_kinds")
-    return "–" if not k else " / ".join(f"{k[name]:.3f}" for name in ("same_stack", "same_class", "other_class"))
+    return "–" if not k else " / ".join(f"{k[name]:.3f}" for name in WRONG_OBJECT_KINDS)
 
 
 def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
