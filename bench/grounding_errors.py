@@ -93,7 +93,7 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
     captured: list[tuple[Any, ...]] = []
 
     def keep(module: Any, args: tuple[Any, ...], output: tuple[Any, ...]) -> None:
-        boxes, (_, logits, cells) = args[3], output
+        boxes, logits, cells = args[3], output[1], output[2]  # the head returns (joints, grounding logits, cells, ...)
         top = logits.argmax(1)
         captured.append((boxes[torch.arange(len(boxes)), top].numpy(), cells.argmax(1).numpy()))
 

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 from core.errors import InputError
 
 METADATA_KEY = b"nico_shards"
-FORMAT_VERSION = 2  # 2: joints_norm by the training split's min/max; cameras in the metadata
+FORMAT_VERSION = 3  # 2: joints_norm by the training split's min/max; cameras in the metadata; 3: cells
 JOINT_NORMALISATION = "train_minmax"
 MANIFEST = "manifest.json"
 LIST_F32 = pa.list_(pa.float32())
@@ -31,6 +31,7 @@ SCHEMA = pa.schema(
         ("boxes", pa.list_(BOX)),  # null entry = block not visible (no invented box)
         ("classes", pa.list_(pa.string())),
         ("block_ids", pa.list_(pa.int32())),
+        ("cells", pa.list_(pa.list_(pa.int32(), 3))),  # (x, y, z) of every block in its layout, block_ids order
         ("visible", LIST_F32),
         ("present", pa.list_(pa.bool_())),  # normalised visibility flag, whatever the renderer wrote
         ("target_block_id", pa.int32()),
@@ -90,6 +91,18 @@ def shard_metadata(shard_dir: str | os.PathLike, split: str = "train") -> dict[s
 def class_names(shard_dir: str | os.PathLike, split: str = "train") -> tuple[str, ...]:
     """Class index order of the shards."""
     return tuple(shard_metadata(shard_dir, split)["class_names"])
+
+
+def require_format(md: dict[str, Any], source: str | os.PathLike = "shards") -> None:
+    """InputError unless the shards were written in this code's format (FORMAT_VERSION)."""
+    found = md.get("format_version")
+    if found != FORMAT_VERSION:
+        raise InputError(
+            source,
+            "schema metadata",
+            f"shards of format_version {found}, this code reads {FORMAT_VERSION} "
+            "(written by an older pipeline.shards: rerun `dvc repro shards`)",
+        )
 
 
 def joint_range(md: dict[str, Any], source: str | os.PathLike = "shards") -> tuple[np.ndarray, np.ndarray]:

@@ -94,6 +94,8 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out[key] = torch.tensor([b[key] for b in batch], dtype=torch.long)
     for key in ("boxes", "labels", "sample_id", "sentence", "background_id"):
         out[key] = [b[key] for b in batch]
+    if "levels" in batch[0]:  # the shard loader's items carry each box's block level
+        out["levels"] = [b["levels"] for b in batch]
     if "tokens" in batch[0]:
         seqs = [b["tokens"] for b in batch]
         L = max(1, max(len(s) for s in seqs))

@@ -45,6 +45,7 @@ from core.shards import (
     file_metadata,
     joint_range,
     read_manifest,
+    require_format,
     shard_files,
 )
 from model.vocab import Tokenizer
@@ -58,6 +59,7 @@ _COLUMNS = (
     "classes",
     "present",
     "block_ids",
+    "cells",
     "variant",
     "target_class",
     "target_box",
@@ -223,6 +225,7 @@ class ShardDataset(IterableDataset):
             raise InputError(self.shard_dir / split, "files", "the split holds no samples")
         self.files = [f for f, _ in files]
         self.meta = file_metadata(self.files[0])
+        require_format(self.meta, self.files[0])
         self.class_names = tuple(self.meta["class_names"])
         self._class_index = {c: i for i, c in enumerate(self.class_names)}
         self.joint_names = tuple(self.meta["joint_names"])
@@ -398,14 +401,19 @@ class ShardDataset(IterableDataset):
                 image = image_tensor(data, self.image_size, self.input_size)
         except ValueError as e:
             raise InputError(g["_path"], f"row group {g['_gi']} sample {sid!r} image", str(e)) from e
-        vis = [(b, c) for b, c, p in zip(g["boxes"][i], g["classes"][i], g["present"][i]) if p]
-        boxes = crop.boxes_to_crop([b for b, _ in vis]).astype(np.float32)
-        labels = [self._class_index[c] for _, c in vis]
+        vis = [
+            (b, c, cell[2])
+            for b, c, cell, p in zip(g["boxes"][i], g["classes"][i], g["cells"][i], g["present"][i])
+            if p
+        ]
+        boxes = crop.boxes_to_crop([b for b, _, _ in vis]).astype(np.float32)
+        labels = [self._class_index[c] for _, c, _ in vis]
         sentence = g["sentence"][i]
         item = dict(
             image=image,
             boxes=torch.from_numpy(boxes),
             labels=torch.tensor(labels, dtype=torch.long),
+            levels=torch.tensor([z for _, _, z in vis], dtype=torch.long),  # each box's block level
             joints=torch.tensor(g["joints_norm"][i], dtype=torch.float32),
             joints_rad=torch.tensor(g["joints"][i], dtype=torch.float32),
             target_box=torch.from_numpy(crop.boxes_to_crop(g["target_box"][i])[0].astype(np.float32)),

@@ -146,6 +146,7 @@ class GroundedReachHead(nn.Module):
         num_classes: int = 0,
         decode: str = "mean",
         level_features: bool = False,
+        block_levels: bool = False,
     ):
         super().__init__()
         if decode not in DECODES:
@@ -170,6 +171,9 @@ class GroundedReachHead(nn.Module):
         n_geo = levels * 4 + 3 + 4 if camera else 4
         if level_features and reach != "cell":
             raise ValueError("level_features add per-level logits to the cells: they need reach 'cell'")
+        if block_levels and not level_features:
+            raise ValueError("block_levels trains the level head of level_features: it needs level_features")
+        self.block_levels = bool(block_levels)
         if reach == "cell":
             if not camera:
                 raise ValueError("the cell head needs the camera")
@@ -224,9 +228,10 @@ class GroundedReachHead(nn.Module):
 
     def attend(
         self, features: list[Tensor], encoding: Tensor, mask: Tensor, class_logits: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """Grounding logits [B, N] over all anchors and the attended features [B, C];
-        class_logits [B, N, classes]: the detector's, for the class prior."""
+    ) -> tuple[Tensor, Tensor, list[Tensor]]:
+        """Grounding logits [B, N] over all anchors, the attended features [B, C] and the tower's
+        hidden map of each level [B, C, H, W]; class_logits [B, N, classes]: the detector's, for the
+        class prior."""
         s = self.sentence_vector(encoding, mask)
         logits, hidden = [], []
         for f, stride in zip(features, self.strides):
@@ -249,7 +254,7 @@ class GroundedReachHead(nn.Module):
             wloc = alpha[:, i0 : i0 + n].view(b, h * w, a).sum(2)  # [B, HW]
             out = out + torch.einsum("bl,bcl->bc", wloc, x.flatten(2))
             i0 += n
-        return logits_all, cast(Tensor, out)  # a Tensor: the features hold at least one level
+        return logits_all, cast(Tensor, out), hidden  # out is a Tensor: the features hold at least one level
 
     def _rays(self, camera: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """fx, fy, cx, cy [B] and the camera centre [B, 3] and R^T [B, 3, 3] in the board frame."""
@@ -345,14 +350,14 @@ class GroundedReachHead(nn.Module):
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
         class_logits: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """(normalised joints [B, joints], grounding logits [B, N], cell logits [B, cells] or None);
-        boxes [B, N, 4] per anchor.
+    ) -> tuple[Tensor, Tensor, Tensor | None, list[Tensor]]:
+        """(normalised joints [B, joints], grounding logits [B, N], cell logits [B, cells] or None,
+        the grounding tower's hidden maps per level); boxes [B, N, 4] per anchor.
 
         Training with target_boxes: each sample's attended box is replaced by its true target box
         with probability `teacher_forcing`, so that the joints MLP learns the geometry from clean
         boxes while the attention is still learning where the target is."""
-        logits, feats = self.attend(features, encoding, mask, class_logits)
+        logits, feats, hidden = self.attend(features, encoding, mask, class_logits)
         if self.decode == "mode" and not self.training:
             box = boxes[torch.arange(len(boxes), device=boxes.device), logits.argmax(1)]
         else:
@@ -364,7 +369,24 @@ class GroundedReachHead(nn.Module):
         if self.feature is not None:
             x = torch.cat([x, self.feature(feats)], 1)
         joints, cells = self.outputs(x, self.level(feats) if self.level is not None else None)
-        return joints, logits, cells
+        return joints, logits, cells, hidden
+
+    def block_level_loss(self, hidden: list[Tensor], matched: list[Tensor], levels: list[Tensor]) -> Tensor:
+        """Cross-entropy of the level of every block (block_levels): the level head read at each
+        anchor the detector's matcher gives a block (matched: anchor -> box index, < 0 none), on the
+        tower's hidden vector at that anchor's location; levels: each image's block levels [M]."""
+        if self.level is None:
+            raise ValueError("block_level_loss: this head has no level head (level_features)")
+        a = self.tower.num_anchors
+        # [B, N, levels] in torchvision's anchor order (level, h, w, a): a location's anchors share it
+        logits = torch.cat([self.level(x.flatten(2).transpose(1, 2)).repeat_interleave(a, 1) for x in hidden], 1)
+        total, count = logits.new_zeros(()), 0
+        for lg, m, lv in zip(logits, matched, levels):
+            fg = torch.where(m >= 0)[0]
+            if fg.numel():
+                total = total + F.cross_entropy(lg[fg], lv.to(lg.device)[m[fg]], reduction="sum")
+                count += int(fg.numel())
+        return total / max(1, count)
 
     def replay_loss(
         self, target_boxes: Tensor, camera: Tensor | None, joints: Tensor, cells: Tensor | None = None

@@ -128,14 +128,15 @@ class VisuomotorRetinaNet(RetinaNet):
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
         class_logits: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, list[Tensor] | None]:
         """(normalised joints, grounding logits, cell logits, logits of the class the sentence
-        names; each None where the head has none) from the pyramid and the sentence: the
+        names, the grounding tower's hidden maps; each None where the head has none) from the
+        pyramid and the sentence: the
         visuomotor head on its own, so that one image's features serve several sentences.
         class_logits: the detector's, read by the grounded head's class prior."""
         encoding, mask = self.language(tokens, token_mask)
         if not self.grounded:
-            return self.visuomotor(features, encoding, mask, camera), None, None, None
+            return self.visuomotor(features, encoding, mask, camera), None, None, None, None
         if anchors is None:
             raise ValueError("the grounded head needs the anchors")
         if self.loss_weights.reg > 0 and regression is not None:
@@ -144,9 +145,9 @@ class VisuomotorRetinaNet(RetinaNet):
         else:
             boxes = torch.stack(anchors)
         head = cast(GroundedReachHead, self.visuomotor)
-        joints, logits, cells = head(features, encoding, mask, boxes, camera, target_boxes, class_logits)
+        joints, logits, cells, hidden = head(features, encoding, mask, boxes, camera, target_boxes, class_logits)
         named = head.named_class_logits(encoding, mask) if head.named_class is not None else None
-        return joints, logits, cells, named
+        return joints, logits, cells, named, hidden
 
     def forward(
         self,
@@ -207,7 +208,7 @@ class VisuomotorRetinaNet(RetinaNet):
             joints_pred = None
             if reach:
                 assert tokens is not None and token_mask is not None and joints is not None  # checked and set above
-                joints_pred, logits, cell_logits, named = self.reach(
+                joints_pred, logits, cell_logits, named, hidden = self.reach(
                     features,
                     anchors,
                     outputs.get("bbox_regression"),
@@ -231,6 +232,13 @@ class VisuomotorRetinaNet(RetinaNet):
                         if target_labels is None:
                             raise ValueError("training the class prior needs target_labels")
                         losses["named"] = grounded.named_class_loss(named, target_labels)
+                if hidden is not None and cast(GroundedReachHead, self.visuomotor).block_levels:
+                    assert anchors is not None  # the grounded head always gets anchors
+                    if targets is None or any("levels" not in t for t in targets):
+                        raise ValueError("training block_levels needs every target's block levels (targets' 'levels')")
+                    losses["level"] = cast(GroundedReachHead, self.visuomotor).block_level_loss(
+                        hidden, matched if detect else self.match(targets, anchors), [t["levels"] for t in targets]
+                    )
                 if self.grounded and target_boxes is not None:
                     replay = cast(GroundedReachHead, self.visuomotor).replay_loss(
                         target_boxes, camera, joints, target_cells
@@ -238,6 +246,7 @@ class VisuomotorRetinaNet(RetinaNet):
                     if replay is not None:
                         losses["replay"] = replay
             weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis, "cell": w.vis}
+            weight["level"] = w.vis
             weight["named"] = w.ground
             # a Tensor, not sum()'s start 0: at least one task is on (set_loss_weights)
             losses["total"] = cast(Tensor, sum(weight[k] * v for k, v in losses.items()))
@@ -248,12 +257,12 @@ class VisuomotorRetinaNet(RetinaNet):
         if reach:
             assert tokens is not None and token_mask is not None  # eval: reach means tokens were given
             regression, class_logits = head_outputs["bbox_regression"], head_outputs["cls_logits"]
-            joints_pred, _, _, _ = self.reach(
+            joints_pred, *_ = self.reach(
                 features, anchors, regression, tokens, token_mask, camera, class_logits=class_logits
             )
             if alt_tokens is not None:
                 alt_mask = alt_tokens != 0 if alt_mask is None else alt_mask
-                joints_alt, _, _, _ = self.reach(
+                joints_alt, *_ = self.reach(
                     features, anchors, regression, alt_tokens, alt_mask, camera, class_logits=class_logits
                 )
         per_level = [x.size(2) * x.size(3) * self.anchor_generator.num_anchors_per_location()[0] for x in features]
@@ -303,6 +312,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             num_classes=config.num_classes if config.uses_class_prior else 0,
             decode=vm.decode,
             level_features=vm.level_features,
+            block_levels=vm.block_levels,
         )
     else:
         visuomotor = VisuomotorHead(

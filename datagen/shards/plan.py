@@ -142,6 +142,7 @@ def plan_shards(
                     target_class=tclass,
                     target_box=r["boxes"][tk],
                     target_cell=list(tcell),
+                    cells=[list(lay[b][1]) for b in r["block_ids"]],
                     joints=q.tolist(),
                     joints_norm=qn.tolist(),
                     split=s["split"],

@@ -81,7 +81,11 @@ def to_device(batch: Mapping[str, Any], device: torch.device, grid: tuple[int, i
         "images": batch["image"].to(device, non_blocking=True),
         "tokens": batch["tokens"].to(device),
         "token_mask": batch["token_mask"].to(device),
-        "targets": [{"boxes": b.to(device), "labels": l.to(device)} for b, l in zip(batch["boxes"], batch["labels"])],
+        "targets": [
+            {"boxes": b.to(device), "labels": l.to(device)}
+            | ({"levels": batch["levels"][i].to(device)} if "levels" in batch else {})
+            for i, (b, l) in enumerate(zip(batch["boxes"], batch["labels"]))
+        ],
         "joints": batch["joints"].to(device),
         "camera": batch["camera"].to(device) if "camera" in batch else None,
         "target_boxes": batch["target_box"].to(device),

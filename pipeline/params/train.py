@@ -90,7 +90,8 @@ SECTION: dict[str, Spec] = {
                 rules_of(
                     VISUOMOTOR,
                     *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
-                    *("decode", "level_features", "camera", "visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
+                    *("decode", "level_features", "block_levels", "camera"),
+                    *("visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
                 )
             ),
         }

@@ -133,6 +133,9 @@ def test_row_contents_match_inputs(built: tuple[dict[str, Path], dict[str, Any]]
         src = renders.loc[sid]
         assert r.image == src.image  # JPEG bytes passed through untouched
         assert list(r.classes) == list(src.classes) and list(r.block_ids) == list(src.block_ids)
+        # every block's cell in its layout, in block_ids order (the level head's labels)
+        want = [tuple(int(lay.loc[(r.layout_id, k)][c]) for c in "xyz") for k in r.block_ids]
+        assert [tuple(c) for c in r.cells] == want
         hidden = [i for i, p in enumerate(r.present) if not p]
         assert all(r.boxes[i] is None for i in hidden)
         assert hidden == ([0] if r.layout_id == 3 else [])

@@ -70,6 +70,7 @@ def test_items_and_metadata(shard_dir: Path) -> None:
         assert it["boxes"].shape == (len(vis), 4) and it["labels"].tolist() == [
             blocks.CLASS_INDEX[r.classes[i]] for i in vis
         ]
+        assert it["levels"].tolist() == [r.cells[i][2] for i in vis]  # each box's block level
         scale = np.array([248 / IMG_W, 136 / IMG_H] * 2)
         np.testing.assert_allclose(it["boxes"].numpy(), np.stack([r.boxes[i] for i in vis]) * scale, rtol=1e-5)
         np.testing.assert_allclose(it_full["target_box"].numpy(), r.target_box, rtol=1e-6)

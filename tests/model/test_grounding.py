@@ -65,7 +65,7 @@ def test_attention_sums_to_one_and_the_sentence_changes_it() -> None:
     h.strides = (8, 16)
     enc = torch.rand(2, 5, 8)
     mask = torch.ones(2, 5, dtype=torch.bool)
-    logits, _ = h.attend([f.expand(2, -1, -1, -1) for f in feats], enc, mask)
+    logits, _, _ = h.attend([f.expand(2, -1, -1, -1) for f in feats], enc, mask)
     assert logits.shape == (2, (4 * 6 + 2 * 3) * 9)
     a = logits.softmax(1)
     assert torch.allclose(a.sum(1), torch.ones(2))
@@ -152,7 +152,7 @@ def test_level_features_learn_from_the_cells_loss_and_need_the_cell_head() -> No
     features = [torch.randn(1, 16, 34, 62)]
     boxes = box[:, None].expand(1, 34 * 62 * 9, 4)
     tokens = torch.randn(1, 5, 8)
-    _, _, cells = h(features, tokens, torch.ones(1, 5, dtype=torch.bool), boxes, cam)
+    _, _, cells, _ = h(features, tokens, torch.ones(1, 5, dtype=torch.bool), boxes, cam)
     assert cells is not None
     h.cell_loss(cells, torch.tensor([(2 * 8 + 3) * 8 + 1])).backward()
     assert h.level is not None and h.level[-1].weight.grad is not None and h.level[-1].weight.grad.abs().sum() > 0
@@ -206,7 +206,7 @@ def test_the_class_prior_puts_the_attention_on_anchors_the_detector_scores_as_th
     class_logits[0, 5, 1] = 6.0  # a confident detection of the named class
     class_logits[0, 7, 2] = 6.0  # and one of another class
     enc, mask = torch.rand(1, 4, 8), torch.ones(1, 4, dtype=torch.bool)
-    logits, _ = h.attend(feats, enc, mask, class_logits)
+    logits, _, _ = h.attend(feats, enc, mask, class_logits)
     assert int(logits.argmax()) == 5
     assert logits.softmax(1)[0, 5] > 0.5 > logits.softmax(1)[0, 7]
     with pytest.raises(ValueError, match="class_logits"):
@@ -233,3 +233,31 @@ def test_mode_decoding_reads_the_box_of_the_top_anchor() -> None:
     h.geometry = lambda box, camera: seen.setdefault("box", box) * 0 + torch.zeros(1, 4)  # type: ignore[method-assign]
     h(feats, enc, mask, boxes, None, None, class_logits)
     torch.testing.assert_close(seen["box"][0], boxes[0, 5])
+
+
+def test_block_levels_read_every_matched_anchor_at_its_location() -> None:
+    """block_level_loss: the level head on the tower's hidden vector at each matched anchor's
+    location, cross-entropy against that block's level; unmatched anchors do not count."""
+    h = head(reach="cell", level_features=True, block_levels=True)
+    assert h.level is not None
+    torch.nn.init.normal_(h.level[-1].weight)
+    hidden = [torch.randn(2, 16, 3, 4), torch.randn(2, 16, 2, 2)]
+    n = (12 + 4) * 9
+    matched = [torch.full((n,), -1), torch.full((n,), -1)]
+    matched[0][5 * 9 + 3] = 0  # location 5 of P3 (row 1, column 1), anchor 3 -> box 0
+    matched[1][12 * 9 + 2 * 9 + 8] = 1  # location 2 of P4, its last anchor -> box 1
+    levels = [torch.tensor([4]), torch.tensor([0, 6])]
+    loss = h.block_level_loss(hidden, matched, levels)
+    want = torch.stack(
+        [
+            torch.nn.functional.cross_entropy(h.level(hidden[0][0, :, 1, 1])[None], torch.tensor([4])),
+            torch.nn.functional.cross_entropy(h.level(hidden[1][1, :, 1, 0])[None], torch.tensor([6])),
+        ]
+    ).mean()
+    torch.testing.assert_close(loss, want)
+    loss.backward()
+    assert h.level[-1].weight.grad is not None and h.level[-1].weight.grad.abs().sum() > 0
+    none = h.block_level_loss(hidden, [torch.full((n,), -1)] * 2, levels)
+    assert float(none) == 0.0
+    with pytest.raises(ValueError, match="level_features"):
+        head(reach="cell", block_levels=True)

@@ -309,3 +309,33 @@ def test_the_class_prior_trains_the_named_class_and_is_off_without_the_class_los
     # the loss ablation without classes: nothing to read, so no prior (and no error)
     ablated = build_model(tiny(fusion="grounded", camera=True, fpn_channels=32, class_prior=True, loss_cls=0.0))
     assert ablated.visuomotor.named_class is None
+
+
+def test_block_levels_add_the_level_loss_of_every_matched_block():
+    """With block_levels the training losses hold `level` (weighted as the joints), from the
+    targets' block levels; without them in the targets it is an error naming them."""
+    torch.manual_seed(0)
+    cfg = tiny(
+        fusion="grounded",
+        camera=True,
+        norm="group",
+        fpn_channels=32,
+        loss_ground=1.0,
+        reach="cell",
+        level_features=True,
+        block_levels=True,
+    )
+    model = build_model(cfg).train()
+    model.visuomotor.set_cell_joints(torch.rand(cfg.num_cells, 6))
+    images, tokens, mask, targets, joints = batch()
+    with_levels = [{**t, "levels": torch.arange(len(t["labels"]))} for t in targets]
+    target_boxes = torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]])
+    kw = {"camera": _camera(2), "target_boxes": target_boxes, "target_cells": torch.tensor([3, 70])}
+    losses, _ = model(images, tokens, mask, with_levels, joints, **kw)
+    assert float(losses["level"]) > 0
+    parts = ("reg", "cls", "vis", "cell", "level", "ground")
+    assert torch.allclose(losses["total"], sum(losses[k] for k in parts))
+    losses["total"].backward()
+    assert model.visuomotor.level[-1].weight.grad.abs().sum() > 0  # zero at the start: its last layer learns first
+    with pytest.raises(ValueError, match="levels"):
+        model(images, tokens, mask, targets, joints, **kw)

@@ -196,6 +196,8 @@ RECORDED: dict[str, tuple[str, dict[str, Any]]] = {
 BEFORE_PRECISION: dict[str, Any] = {"train.precision": "fp32", "train.iterations": 3600}
 # Short probes of the precision (params.yaml's recipe otherwise): the same 750 iterations each
 PRECISION_SHORT: dict[str, Any] = {"train.iterations": 750, "train.warmup": 50, **SHORT_EVAL}
+# Every recipe recorded before visuomotor.block_levels (issue 19, ninth session) trained without it
+BEFORE_BLOCK_LEVELS: dict[str, Any] = {"train.visuomotor.block_levels": False}
 RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
     **{name: (what, {**BEFORE_PRECISION, **overrides}) for name, (what, overrides) in RECORDED.items()},
     "fp32-short": (
@@ -237,6 +239,11 @@ RECIPES: dict[str, tuple[str, dict[str, Any]]] = {
         {"train.seed": 1},
     ),
 }
+RECIPES = {name: (what, {**BEFORE_BLOCK_LEVELS, **overrides}) for name, (what, overrides) in RECIPES.items()}
+RECIPES["block-levels-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v6: block_levels) with train.seed 1: the second seed of the winner",
+    {"train.seed": 1},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
