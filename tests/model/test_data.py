@@ -236,3 +236,14 @@ def test_target_rows_are_the_items_metadata_without_their_images(shard_dir: Path
         for key in ("target_box", "camera", "joints", "target_cell"):
             assert torch.equal(got[key], torch.stack([it[key] for it in items])), key
         assert got["background_id"] == [it["background_id"] for it in items]
+
+
+def test_shards_of_another_format_are_refused_by_name(shard_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Shards written by an older pipeline.shards (here: this code reading one format further on)
+    stop the loader with the file, its format and the command that rewrites them."""
+    monkeypatch.setattr(shards_contract, "FORMAT_VERSION", shards_contract.FORMAT_VERSION + 1)
+    first = sorted((shard_dir / "train").glob("part-*.parquet"))[0]
+    with pytest.raises(
+        InputError, match=rf"{first.name}: schema metadata: shards of format_version 3.*dvc repro shards"
+    ):
+        ShardDataset(shard_dir, "train")
