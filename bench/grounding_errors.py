@@ -16,7 +16,9 @@ sample falls in one class:
 - `no block`: it overlaps no block by IoU >= 0.5.
 
 Prints the share of each class, per validation background too, and by the target's level (the
-cell right; the square right but the level too low or too high), and writes them to
+cell right; the square right but the level too low or too high), and, for every camera of the
+shards, how far a block one level up moves in the model's frame against the block's height there
+(`level_cue`: the image evidence of a block's level that its box carries), and writes them to
 reports/bench/grounding_errors.json (`--json PATH` elsewhere). Tells a grounding error (which block)
 from a geometry error (which cell of the right block), the two causes of a missed reach.
 """
@@ -62,12 +64,15 @@ def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell:
     return CLASSES[-2] if on_other >= MATCH_IOU else CLASSES[-1]  # other block / no block
 
 
-def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) -> list[dict[str, Any]]:
+def attended_and_cells(
+    checkpoint: Path, max_samples: int, batch_size: int = 4
+) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any]:
     """Per validation sample: background, attended box, target box, the other blocks' boxes,
-    argmax and true cell."""
+    argmax and true cell; with every background's camera in the model's frame and the board."""
     import torch
     from torch.utils.data import DataLoader
 
+    from core.crop import Crop
     from core.workspace import stage_paths
     from model.batch import collate
     from model.checkpoint import load
@@ -122,7 +127,32 @@ def attended_and_cells(checkpoint: Path, max_samples: int, batch_size: int = 4) 
                     }
                 )
     hook.remove()
-    return rows
+    (iw, ih), (w, h) = dataset.image_size, dataset.input_size
+    whole = Crop(0.0, 0.0, w / iw, h / ih, (w, h))  # the whole image, resized (frame: image)
+    cameras = {bg: dataset.crops.get(bg, whole).camera(c) for bg, c in dataset.meta["cameras"].items()}
+    return rows, cameras, cfg.board
+
+
+def level_cue(cameras: dict[str, dict[str, Any]], board: Any) -> dict[str, dict[str, float]]:
+    """Per camera {K, R, t} of the model's frame: medians over the board's cells of the vertical
+    image shift of a block one level up (px), the block's projected height (px), and their ratio.
+    A small ratio (a camera looking steeply down) leaves the level to cues other than the box."""
+    from core.camera import project
+
+    s, b, n, levels = board.square_size, board.block_size, board.squares, board.levels
+    corners = np.array([[dx, dy, dz] for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)], float) * b / 2
+    x, y, z = np.meshgrid(np.arange(n), np.arange(n), np.arange(levels), indexing="ij")
+    centres = np.stack([(x + 0.5) * s, (y + 0.5) * s, (z + 0.5) * b], -1)  # [n, n, levels, 3]
+    out = {}
+    for bg, cam in sorted(cameras.items()):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.asarray(cam["R"], float), np.asarray(cam["t"], float).ravel()
+        v = project(np.asarray(cam["K"], float), T, centres[..., None, :] + corners)[..., 1]  # [n, n, levels, 8]
+        top, bottom = v.min(-1), v.max(-1)
+        shift = float(np.median(top[..., :-1] - top[..., 1:]))
+        height = float(np.median(bottom - top))
+        out[bg] = {"shift_px": round(shift, 2), "height_px": round(height, 2), "ratio": round(shift / height, 3)}
+    return out
 
 
 def shares(classes: Sequence[str]) -> dict[str, float]:
@@ -162,7 +192,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--json", type=Path, help="where to write the figures (default reports/bench/grounding_errors.json)"
     )
     a = ap.parse_args(argv)
-    rows = attended_and_cells(a.checkpoint, a.max_samples)
+    rows, cameras, board = attended_and_cells(a.checkpoint, a.max_samples)
     per_bg: dict[str, list[str]] = defaultdict(list)
     every = []
     for r in rows:
@@ -193,6 +223,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"  z {z}: {v['samples']:5d}  {v['cell_right']:.3f}  "
             f"{v['square_right_level_too_low']:.3f} / {v['square_right_level_too_high']:.3f}"
         )
+    cue = level_cue(cameras, board)
+    figures["level_cue"] = cue
+    print("per camera, in the model's frame: a block one level up moves (px) / the block's height (px) = ratio")
+    for bg, v in cue.items():
+        print(f"  {bg}: {v['shift_px']:5.1f} / {v['height_px']:5.1f} = {v['ratio']:.2f}")
     path = write_figures("grounding_errors", figures, a.json)
     print(f"wrote {path}")
 

@@ -150,7 +150,9 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
 
     torch.set_num_threads(threads)
     params = profile_params(name)
-    params["train"] = {**params["train"], "iterations": warmup + reps, "checkpoint_every": 10**6, "log_every": 1}
+    # train.log_every stays the profile's: a dvclive point every step cost ~0.06 s of a 0.55 s step
+    # (issue 19, tenth session), a fixed cost that took more from the faster profiles' ratios
+    params["train"] = {**params["train"], "iterations": warmup + reps, "checkpoint_every": 10**6}
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         inputs = stage_paths("train")  # the workspace's data set, as dvc.yaml gives it to the stage

@@ -156,6 +156,28 @@ def test_the_level_breakdown_tells_too_low_from_too_high():
     assert levels["1"]["square_right_level_too_low"] == 0.25 and levels["1"]["square_right_level_too_high"] == 0.25
 
 
+def _camera_at(centre, R) -> dict:
+    """A 320 x 192 camera {K, R, t} at `centre` (board frame, m) with rotation R (board -> camera)."""
+    R = np.asarray(R, float)
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 96.0], [0.0, 0.0, 1.0]])
+    return {"K": K, "R": R, "t": -R @ np.asarray(centre, float)}
+
+
+def test_the_level_cue_is_small_looking_down_and_a_block_high_looking_across():
+    """A camera straight above the board sees a block one level up grow, not move (ratio ~0); one
+    level with the blocks and looking along the board sees it rise by its own height (ratio ~1)."""
+    from bench.grounding_errors import level_cue
+    from model.config import BoardConfig
+
+    board = BoardConfig()
+    down = _camera_at([0.12, 0.12, 1.0], [[1, 0, 0], [0, -1, 0], [0, 0, -1]])  # optical axis along -z
+    across = _camera_at([0.12, -0.8, 0.1], [[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # along +y, image up = +z
+    cue = level_cue({"down": down, "across": across}, board)
+    assert abs(cue["down"]["ratio"]) < 0.1
+    assert 0.9 < cue["across"]["ratio"] < 1.1
+    assert cue["across"]["height_px"] > 0 and set(cue["down"]) == {"shift_px", "height_px", "ratio"}
+
+
 def test_the_box_error_is_per_edge():
     from bench.grounding_errors import box_error
 

@@ -244,6 +244,16 @@ RECIPES["block-levels-seed1"] = (
     "params.yaml's recipe (cpu-profile-v6: block_levels) with train.seed 1: the second seed of the winner",
     {"train.seed": 1},
 )
+# Issue 19, tenth session: a smaller crop, against params.yaml's recipe at 750 iterations each
+IN256: dict[str, Any] = {"train.input_size": [256, 160], "train.anchors.sizes": [8, 16, 32]}
+RECIPES["v6-short"] = (
+    "params.yaml's recipe (cpu-profile-v6), 750 iterations: the control of in256-short",
+    PRECISION_SHORT,
+)
+RECIPES["in256-short"] = (
+    "v6-short with a 256 x 160 crop (0.67 x the pixels; anchors 8-16-32 px, scaled with it), 750 iterations",
+    {**PRECISION_SHORT, **IN256},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
