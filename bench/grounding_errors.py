@@ -2,6 +2,7 @@
 
     python -m bench.grounding_errors                      # models/, the first 600 validation samples
     python -m bench.grounding_errors --checkpoint data/learning/<recipe>/models --max-samples 1500
+    python -m bench.grounding_errors --max-samples 1500 --without-level-head --json /tmp/no-level.json
 
 For each validation sample (the shards' seeded order, as evaluate takes them) the model runs with
 its sentence; the grounded head's attention logits and cell logits are read at its output. The
@@ -21,6 +22,8 @@ shards, how far a block one level up moves in the model's frame against the bloc
 (`level_cue`: the image evidence of a block's level that its box carries), and writes them to
 reports/bench/grounding_errors.json (`--json PATH` elsewhere). Tells a grounding error (which block)
 from a geometry error (which cell of the right block), the two causes of a missed reach.
+`--without-level-head` reads the cells without the level head's logits (level_features), the box's
+geometry alone: what the image's level evidence adds.
 """
 
 from __future__ import annotations
@@ -65,10 +68,11 @@ def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell:
 
 
 def attended_and_cells(
-    checkpoint: Path, max_samples: int, batch_size: int = 4
+    checkpoint: Path, max_samples: int, batch_size: int = 4, level_head: bool = True
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any]:
     """Per validation sample: background, attended box, target box, the other blocks' boxes,
-    argmax and true cell; with every background's camera in the model's frame and the board."""
+    argmax and true cell; with every background's camera in the model's frame and the board.
+    `level_head` False: the cells without the level head's logits (an ablation at inference)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -84,6 +88,10 @@ def attended_and_cells(
         raise SystemExit(
             f"{checkpoint}: fusion {model.config.visuomotor.fusion!r}: only the grounded head attends to a block"
         )
+    if not level_head:
+        if model.visuomotor.level is None:
+            raise SystemExit(f"{checkpoint}: --without-level-head: this model has no level head (level_features)")
+        model.visuomotor.level = None
     cfg = model.config
     shards = ROOT / stage_paths("evaluate", ROOT / "dvc.yaml")["shards"]  # the workspace's, as evaluate reads them
     dataset = ShardDataset(
@@ -191,8 +199,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument(
         "--json", type=Path, help="where to write the figures (default reports/bench/grounding_errors.json)"
     )
+    ap.add_argument(
+        "--without-level-head", action="store_true", help="the cells without the level head's logits (an ablation)"
+    )
     a = ap.parse_args(argv)
-    rows, cameras, board = attended_and_cells(a.checkpoint, a.max_samples)
+    rows, cameras, board = attended_and_cells(a.checkpoint, a.max_samples, level_head=not a.without_level_head)
     per_bg: dict[str, list[str]] = defaultdict(list)
     every = []
     for r in rows:
@@ -201,7 +212,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         every.append(c)
     overall = shares(every)
     per_background = {bg: {"samples": len(v), **shares(v)} for bg, v in sorted(per_bg.items())}
-    figures = {"samples": len(rows), "all": overall, "per_background": per_background}
+    figures = {
+        "samples": len(rows),
+        "level_head": not a.without_level_head,
+        "all": overall,
+        "per_background": per_background,
+    }
     on_target = [r for r, c in zip(rows, every) if c.startswith("right block")]
     if on_target:
         error = box_error(on_target)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any, cast
 
@@ -103,13 +104,26 @@ def save_record(path: str | os.PathLike, record: dict[str, Any]) -> None:
         torch.save(record, f)
 
 
+def not_a_checkpoint(path: Path, error: BaseException) -> str:
+    """Why torch.load refused a file, in this format's terms (torch's own text suggests
+    weights_only=False, which is wrong advice for a file that is no checkpoint at all)."""
+    if path.stat().st_size == 0:
+        return "not a checkpoint: the file is empty"
+    if not zipfile.is_zipfile(path):
+        return "not a checkpoint: not a file that torch.save wrote"
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    return f"not a {FORMAT} checkpoint or a damaged one: {first}"
+
+
 def read_record(path: str | os.PathLike) -> dict[str, Any]:
     """A record written by save_record, checked for the format tag and the tensors' checksum."""
     path = Path(path)
     try:
         record = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
+    except OSError as e:
         raise InputError(path, "checkpoint", f"cannot read: {e}") from e
+    except (RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
+        raise InputError(path, "checkpoint", not_a_checkpoint(path, e)) from e
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise InputError(path, "format", f"not a {FORMAT} checkpoint")
     for key in ("config", "vocab", "class_names", "model", "step"):

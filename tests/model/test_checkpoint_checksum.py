@@ -72,3 +72,14 @@ def test_resume_state_checked_too(saved, tmp_path):
     torch.save(record, path)
     with pytest.raises(InputError, match="the file is damaged"):
         read_state(path)
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"), [(b"", "the file is empty"), (b"# a README\n", "not a file that torch.save wrote")]
+)
+def test_a_file_that_is_no_checkpoint_is_named_so(tmp_path, content, reason):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(content)
+    with pytest.raises(InputError) as e:
+        load(tmp_path)
+    assert str(e.value) == f"{bad}: checkpoint: not a checkpoint: {reason}"

@@ -264,3 +264,35 @@ def test_the_support_leaves_no_probability_outside_the_training_targets_cells():
         p = head.cell_logits(geometry).softmax(1)
     assert set(p.argmax(1).tolist()) <= {3, 70, 511}
     assert float(p[:, [3, 70, 511]].sum(1).min()) == pytest.approx(1.0)
+
+
+def test_a_level_window_holds_the_box_and_the_column_under_it():
+    """The window is 2 s square (s the box's larger side): the box centred in x, its top a quarter
+    down, half the window's height under the box's top below it."""
+    from bench.level_windows import window
+
+    image = np.zeros((200, 300, 3), np.uint8)
+    image[80:100, 140:160] = 255  # the box: 20 x 20 px from (140, 80)
+    image[100:130, 140:160] = 100  # the column under it
+    w = window(image, [140, 80, 160, 100], size=40)  # 40 px window of a 40 px square: 1:1
+    assert w.shape == (40, 40, 3)
+    assert (w[10:30, 10:30] == 255).all() and (w[:10, 10:30] == 0).all() and (w[10:30, :10] == 0).all()
+    assert (w[30:40, 10:30] == 100).all()
+
+
+def test_the_squash_shortens_a_window_about_the_boxs_top():
+    """A stripe from the box's top (row 12 of 48) to row 36 keeps its top and is shortened by the
+    drawn factor f in [0.5, 1]; grey (0 after normalising) below it."""
+    import torch
+
+    from bench.level_windows import squash
+
+    x = torch.zeros(1, 1, 48, 48)
+    x[0, 0, 12:36] = 1.0
+    y = squash(x, 0.5, torch.Generator().manual_seed(0))[0, 0]
+    f = 0.5 + 0.5 * float(torch.rand(1, generator=torch.Generator().manual_seed(0)))  # the factor squash drew
+    end = 12 + 24 * f
+    col = y[:, 24]
+    assert 0.5 <= f < 1 and float(col[11]) < 1e-5 and float(col[12]) > 0.99
+    assert torch.allclose(col[12 : int(end) - 1], torch.ones(int(end) - 13), atol=1e-5)
+    assert torch.allclose(col[int(end) + 1 :], torch.zeros(47 - int(end)), atol=1e-5)
