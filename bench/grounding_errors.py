@@ -3,6 +3,7 @@
     python -m bench.grounding_errors                      # models/, the first 600 validation samples
     python -m bench.grounding_errors --checkpoint data/learning/<recipe>/models --max-samples 1500
     python -m bench.grounding_errors --max-samples 1500 --without-level-head --json /tmp/no-level.json
+    python -m bench.grounding_errors --max-samples 1500 --without-sentence-levels --json /tmp/no-sentence.json
 
 For each validation sample (the shards' seeded order, as evaluate takes them) the model runs with
 its sentence; the grounded head's attention logits and cell logits are read at its output. The
@@ -23,7 +24,8 @@ shards, how far a block one level up moves in the model's frame against the bloc
 reports/bench/grounding_errors.json (`--json PATH` elsewhere). Tells a grounding error (which block)
 from a geometry error (which cell of the right block), the two causes of a missed reach.
 `--without-level-head` reads the cells without the level head's logits (level_features), the box's
-geometry alone: what the image's level evidence adds.
+geometry alone: what the image's level evidence adds; `--without-sentence-levels` without the
+sentence's per-level logits (sentence_levels): what the sentence's word on the level adds.
 """
 
 from __future__ import annotations
@@ -68,11 +70,12 @@ def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell:
 
 
 def attended_and_cells(
-    checkpoint: Path, max_samples: int, batch_size: int = 4, level_head: bool = True
+    checkpoint: Path, max_samples: int, batch_size: int = 4, level_head: bool = True, sentence_levels: bool = True
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any]:
     """Per validation sample: background, attended box, target box, the other blocks' boxes,
     argmax and true cell; with every background's camera in the model's frame and the board.
-    `level_head` False: the cells without the level head's logits (an ablation at inference)."""
+    `level_head` / `sentence_levels` False: the cells without the level head's / the sentence's
+    per-level logits (ablations at inference)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -92,6 +95,10 @@ def attended_and_cells(
         if model.visuomotor.level is None:
             raise SystemExit(f"{checkpoint}: --without-level-head: this model has no level head (level_features)")
         model.visuomotor.level = None
+    if not sentence_levels:
+        if model.visuomotor.sentence_level is None:
+            raise SystemExit(f"{checkpoint}: --without-sentence-levels: this model has none (sentence_levels)")
+        model.visuomotor.sentence_level = None
     cfg = model.config
     shards = ROOT / stage_paths("evaluate", ROOT / "dvc.yaml")["shards"]  # the workspace's, as evaluate reads them
     dataset = ShardDataset(
@@ -202,8 +209,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument(
         "--without-level-head", action="store_true", help="the cells without the level head's logits (an ablation)"
     )
+    ap.add_argument(
+        "--without-sentence-levels", action="store_true", help="the cells without the sentence's level logits"
+    )
     a = ap.parse_args(argv)
-    rows, cameras, board = attended_and_cells(a.checkpoint, a.max_samples, level_head=not a.without_level_head)
+    rows, cameras, board = attended_and_cells(
+        a.checkpoint, a.max_samples, level_head=not a.without_level_head, sentence_levels=not a.without_sentence_levels
+    )
     per_bg: dict[str, list[str]] = defaultdict(list)
     every = []
     for r in rows:
@@ -215,6 +227,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     figures = {
         "samples": len(rows),
         "level_head": not a.without_level_head,
+        "sentence_levels": not a.without_sentence_levels,
         "all": overall,
         "per_background": per_background,
     }

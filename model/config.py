@@ -136,6 +136,7 @@ class VisuomotorConfig(Part):
     decode: str = rule("mean", Choice(DECODES))  # grounded, at inference: mean (expected) or mode (top ones)
     level_features: bool = rule(False, Bool())  # reach cell: per-level logits from the attended image features
     block_levels: bool = rule(False, Bool())  # level_features: the level head also learns every matched block's level
+    sentence_levels: bool = rule(False, Bool())  # reach cell: per-level logits from the sentence too
 
     def check_values(self) -> None:
         if self.reach == "cell" and self.fusion != "grounded":
@@ -148,6 +149,8 @@ class VisuomotorConfig(Part):
             raise self.fail("level_features", "per-level logits are added to the cell head's: reach cell")
         if self.block_levels and not self.level_features:
             raise self.fail("block_levels", "trains the level head of level_features: level_features true")
+        if self.sentence_levels and self.reach != "cell":
+            raise self.fail("sentence_levels", "per-level logits are added to the cell head's: reach cell")
         if self.replay and self.feature_dim:
             raise self.fail("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
 
@@ -335,7 +338,7 @@ def _added_keys(*keys: str) -> dict[str, Any]:
 
 # Written to the flat dict only where set (not their default), so that a config which does not use
 # them keeps the checkpoint bytes and the resume fingerprint it had before they existed.
-ADDED_KEYS = _added_keys("level_features", "block_levels")
+ADDED_KEYS = _added_keys("level_features", "block_levels", "sentence_levels")
 
 
 def _convert(kind: Any, value: Any, key: str) -> Any:

@@ -17,6 +17,8 @@ joints.
               top and bottom centres, hit_l is the centre ray's cut with level l's plane (in cells)
             (+ level(attended features)[z], level_features: how high the target stands, read from the
               image; the box alone cannot tell a block on a block from one a cell further back)
+            (+ sentence_level(sentence)[z], sentence_levels: what the sentence says of it, "the box
+              on top of the brick" against "the box on the table")
     joints  = softmax(cells) @ IK table                    the IK table's normalised joints per cell, so
                                                             that a right cell gives the label exactly
             | IK table[argmax cells]                       (decode 'mode': the joints of one cell, which
@@ -147,6 +149,7 @@ class GroundedReachHead(nn.Module):
         decode: str = "mean",
         level_features: bool = False,
         block_levels: bool = False,
+        sentence_levels: bool = False,
     ):
         super().__init__()
         if decode not in DECODES:
@@ -174,6 +177,8 @@ class GroundedReachHead(nn.Module):
         if block_levels and not level_features:
             raise ValueError("block_levels trains the level head of level_features: it needs level_features")
         self.block_levels = bool(block_levels)
+        if sentence_levels and reach != "cell":
+            raise ValueError("sentence_levels add per-level logits to the cells: they need reach 'cell'")
         if reach == "cell":
             if not camera:
                 raise ValueError("the cell head needs the camera")
@@ -206,6 +211,13 @@ class GroundedReachHead(nn.Module):
         glorot_(self.sentence)
         if self.feature is not None:
             glorot_(self.feature)
+        # sentence_levels: per-level logits from the sentence vector (zero at the start); built last and
+        # only where set, so that a head without them draws the same initial weights as before
+        self.sentence_level: nn.Linear | None = None
+        if sentence_levels:
+            self.sentence_level = nn.Linear(d_model, levels)
+            nn.init.zeros_(self.sentence_level.weight)
+            nn.init.zeros_(self.sentence_level.bias)
 
     def sentence_vector(self, encoding: Tensor, mask: Tensor) -> Tensor:
         """The sentence [B, d_model]: the masked mean of its token encodings, projected."""
@@ -227,12 +239,11 @@ class GroundedReachHead(nn.Module):
         return self.prior_weight * torch.log(torch.einsum("bnc,bc->bn", p, q) + 1e-4)
 
     def attend(
-        self, features: list[Tensor], encoding: Tensor, mask: Tensor, class_logits: Tensor | None = None
+        self, features: list[Tensor], s: Tensor, class_logits: Tensor | None = None
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
         """Grounding logits [B, N] over all anchors, the attended features [B, C] and the tower's
-        hidden map of each level [B, C, H, W]; class_logits [B, N, classes]: the detector's, for the
-        class prior."""
-        s = self.sentence_vector(encoding, mask)
+        hidden map of each level [B, C, H, W]; s: the sentence vector; class_logits [B, N, classes]:
+        the detector's, for the class prior."""
         logits, hidden = [], []
         for f, stride in zip(features, self.strides):
             lg, x = self.tower(f, s, self.input_size, stride)
@@ -357,7 +368,8 @@ class GroundedReachHead(nn.Module):
         Training with target_boxes: each sample's attended box is replaced by its true target box
         with probability `teacher_forcing`, so that the joints MLP learns the geometry from clean
         boxes while the attention is still learning where the target is."""
-        logits, feats, hidden = self.attend(features, encoding, mask, class_logits)
+        s = self.sentence_vector(encoding, mask)
+        logits, feats, hidden = self.attend(features, s, class_logits)
         if self.decode == "mode" and not self.training:
             box = boxes[torch.arange(len(boxes), device=boxes.device), logits.argmax(1)]
         else:
@@ -368,8 +380,17 @@ class GroundedReachHead(nn.Module):
         x = self.geometry(box, camera)
         if self.feature is not None:
             x = torch.cat([x, self.feature(feats)], 1)
-        joints, cells = self.outputs(x, self.level(feats) if self.level is not None else None)
+        joints, cells = self.outputs(x, self.level_logits(feats, s))
         return joints, logits, cells, hidden
+
+    def level_logits(self, feats: Tensor, s: Tensor) -> Tensor | None:
+        """Per-level logits [B, levels] of the target: the level head's on the attended features
+        (level_features) plus the sentence's (sentence_levels); None with neither."""
+        out = self.level(feats) if self.level is not None else None
+        if self.sentence_level is not None:
+            said = self.sentence_level(s)
+            out = said if out is None else out + said
+        return out
 
     def block_level_loss(self, hidden: list[Tensor], matched: list[Tensor], levels: list[Tensor]) -> Tensor:
         """Cross-entropy of the level of every block (block_levels): the level head read at each

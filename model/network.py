@@ -313,6 +313,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             decode=vm.decode,
             level_features=vm.level_features,
             block_levels=vm.block_levels,
+            sentence_levels=vm.sentence_levels,
         )
     else:
         visuomotor = VisuomotorHead(

@@ -90,7 +90,7 @@ SECTION: dict[str, Spec] = {
                 rules_of(
                     VISUOMOTOR,
                     *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
-                    *("decode", "level_features", "block_levels", "camera"),
+                    *("decode", "level_features", "block_levels", "sentence_levels", "camera"),
                     *("visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
                 )
             ),

@@ -65,7 +65,7 @@ def test_attention_sums_to_one_and_the_sentence_changes_it() -> None:
     h.strides = (8, 16)
     enc = torch.rand(2, 5, 8)
     mask = torch.ones(2, 5, dtype=torch.bool)
-    logits, _, _ = h.attend([f.expand(2, -1, -1, -1) for f in feats], enc, mask)
+    logits, _, _ = h.attend([f.expand(2, -1, -1, -1) for f in feats], h.sentence_vector(enc, mask))
     assert logits.shape == (2, (4 * 6 + 2 * 3) * 9)
     a = logits.softmax(1)
     assert torch.allclose(a.sum(1), torch.ones(2))
@@ -160,6 +160,37 @@ def test_level_features_learn_from_the_cells_loss_and_need_the_cell_head() -> No
         head(level_features=True)
 
 
+def test_sentence_levels_add_the_sentences_level_logits_to_the_image_ones_and_learn_from_the_cells_loss() -> None:
+    """The sentence's per-level logits start at zero and are added to the level head's; the cells'
+    cross-entropy trains them; a head without them draws the same initial weights as before."""
+    torch.manual_seed(0)
+    plain = head(reach="cell", level_features=True)
+    torch.manual_seed(0)
+    h = head(reach="cell", level_features=True, sentence_levels=True)
+    assert h.sentence_level is not None and plain.sentence_level is None
+    shared = plain.state_dict()
+    assert all(torch.equal(v, shared[k]) for k, v in h.state_dict().items() if not k.startswith("sentence_level."))
+    feats, s = torch.randn(2, 16), torch.randn(2, 8)
+    assert plain.level is not None and h.level is not None
+    torch.testing.assert_close(h.level_logits(feats, s), h.level(feats))
+    torch.nn.init.normal_(h.sentence_level.weight)
+    torch.testing.assert_close(h.level_logits(feats, s), h.level(feats) + h.sentence_level(s))
+    torch.nn.init.zeros_(h.sentence_level.weight)
+    h.set_cell_joints(torch.rand(512, 6, generator=torch.Generator().manual_seed(0)))
+    box, cam = box_on_cell((2, 3, 1))
+    boxes = box[:, None].expand(1, 34 * 62 * 9, 4)
+    _, _, cells, _ = h(
+        [torch.randn(1, 16, 34, 62)], torch.randn(1, 5, 8), torch.ones(1, 5, dtype=torch.bool), boxes, cam
+    )
+    assert cells is not None
+    h.cell_loss(cells, torch.tensor([(2 * 8 + 3) * 8 + 1])).backward()
+    assert h.sentence_level.weight.grad is not None and h.sentence_level.weight.grad.abs().sum() > 0
+    only = head(reach="cell", sentence_levels=True)  # without the level head: the sentence's alone
+    assert only.level is None and only.level_logits(feats, s) is not None
+    with pytest.raises(ValueError, match="reach 'cell'"):
+        head(sentence_levels=True)
+
+
 def test_the_cell_head_learns_from_replay_and_its_loss_includes_the_cell() -> None:
     h = cell_head()
     h.replay, h.replay_batch = 64, 8
@@ -206,14 +237,14 @@ def test_the_class_prior_puts_the_attention_on_anchors_the_detector_scores_as_th
     class_logits[0, 5, 1] = 6.0  # a confident detection of the named class
     class_logits[0, 7, 2] = 6.0  # and one of another class
     enc, mask = torch.rand(1, 4, 8), torch.ones(1, 4, dtype=torch.bool)
-    logits, _, _ = h.attend(feats, enc, mask, class_logits)
+    logits, _, _ = h.attend(feats, h.sentence_vector(enc, mask), class_logits)
     assert int(logits.argmax()) == 5
     assert logits.softmax(1)[0, 5] > 0.5 > logits.softmax(1)[0, 7]
     with pytest.raises(ValueError, match="class_logits"):
-        h.attend(feats, enc, mask)
+        h.attend(feats, h.sentence_vector(enc, mask))
     # the detector is not trained through the prior
     class_logits.requires_grad_(True)
-    h.attend(feats, enc, mask, class_logits)[0].sum().backward()
+    h.attend(feats, h.sentence_vector(enc, mask), class_logits)[0].sum().backward()
     assert class_logits.grad is None
     named = h.named_class_logits(enc, mask)
     assert float(GroundedReachHead.named_class_loss(named, torch.tensor([1])).detach()) < 1e-3

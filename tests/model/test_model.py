@@ -163,7 +163,13 @@ def test_config_round_trip_and_errors():
             "pyramid_levels": 5,
             "frame": "image",
             "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": False},
-            "visuomotor": {"fusion": "pooled", "reach": "regress", "level_features": False, "block_levels": False},
+            "visuomotor": {
+                "fusion": "pooled",
+                "reach": "regress",
+                "level_features": False,
+                "block_levels": False,
+                "sentence_levels": False,
+            },
         },
     )
     c = config_from_params(train, vocab_size=40, image_size=(990, 540), board=PARAMS["backgrounds"]["board"])

@@ -296,3 +296,22 @@ def test_the_squash_shortens_a_window_about_the_boxs_top():
     assert 0.5 <= f < 1 and float(col[11]) < 1e-5 and float(col[12]) > 0.99
     assert torch.allclose(col[12 : int(end) - 1], torch.ones(int(end) - 13), atol=1e-5)
     assert torch.allclose(col[int(end) + 1 :], torch.zeros(47 - int(end)), atol=1e-5)
+
+
+def test_the_sentence_prior_learns_what_a_sentence_says_of_the_level_on_top_of_fixed_logits() -> None:
+    """Trained on base logits that favour level 0 everywhere, the prior learns to name level 1 where
+    the sentence says "on top of" (and keeps 0 where it says "on the table")."""
+    import torch
+
+    from bench.level_windows import SentencePrior
+
+    said = ["the red block on top of the blue block", "the red block on the table"] * 128
+    levels = torch.tensor([1, 0] * 128)
+    base = torch.zeros(len(said), 8)
+    base[:, 0] = 2.0  # the image's logits: level 0 looks likelier
+    language = {"max_tokens": 16, "d_model": 32, "heads": 2, "layers": 1, "ff_dim": 32, "dropout": 0.0}
+    prior = SentencePrior(said, language, seed=0)
+    before = (base[:2] + prior.logits(said[:2])).argmax(1)
+    prior.fit(said, levels, base, epochs=20, seed=0)
+    after = (base[:2] + prior.logits(said[:2])).argmax(1)
+    assert before.tolist() == [0, 0] and after.tolist() == [1, 0]

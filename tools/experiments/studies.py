@@ -67,6 +67,7 @@ PAPER_PROFILE: dict[str, str] = {
     "train.visuomotor.reach": "regress",
     "train.visuomotor.level_features": "false",  # per-level logits belong to the cell head
     "train.visuomotor.block_levels": "false",
+    "train.visuomotor.sentence_levels": "false",
     "train.visuomotor.camera": "false",
     "train.visuomotor.hidden": "[900,900]",
     "train.loss.reg": "1",

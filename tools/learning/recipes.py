@@ -17,6 +17,7 @@ PRE_PRIOR: dict[str, Any] = {
     "train.visuomotor.class_prior": False,
     "train.visuomotor.decode": "mean",
     "train.visuomotor.level_features": False,
+    "train.visuomotor.sentence_levels": False,
     **NO_REFIT,
 }
 # The CPU profile before issue 19 (landed at ef8b601): the whole image at 496 x 272, P3-P7 with the
@@ -253,6 +254,13 @@ RECIPES["v6-short"] = (
 RECIPES["in256-short"] = (
     "v6-short with a 256 x 160 crop (0.67 x the pixels; anchors 8-16-32 px, scaled with it), 750 iterations",
     {**PRECISION_SHORT, **IN256},
+)
+# Every recipe recorded before visuomotor.sentence_levels (issue 19, twelfth session) trained without it
+BEFORE_SENTENCE_LEVELS: dict[str, Any] = {"train.visuomotor.sentence_levels": False}
+RECIPES = {name: (what, {**BEFORE_SENTENCE_LEVELS, **overrides}) for name, (what, overrides) in RECIPES.items()}
+RECIPES["sentence-levels-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v7: sentence_levels) with train.seed 1: the second seed of the winner",
+    {"train.seed": 1},
 )
 
 
