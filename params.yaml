@@ -129,6 +129,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   head_depth: 2          # conv layers of the classification and regression heads (paper: 4)
   frame: board           # board: each image's board crop (core.crop: the board + a full stack, from its calibration); image: the whole image (paper)
   crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
+  crop_outline: false    # (frame board) the crop's pixels outside the region's projected outline (convex hull of the board + margin up to a full stack) grey: no block is there, and off-board distractors do not reach the detector
   input_size: [320, 192] # [width, height] the model sees: the crop's size (paper: the whole image at [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
   iterations: 5400       # ~49 min on an AVX-512 EPYC in bf16, 43,200 images = 1.44 epochs (paper: 32000)
@@ -177,6 +178,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     level_features: true  # (reach cell) per-level logits from the attended image features: how high the target stands (the box alone cannot tell a block on a block from one a cell further back)
     block_levels: true   # (level_features) the level head also learns the level of every block the detector's anchors match (shards' cells), not only the target's
     sentence_levels: true   # (reach cell) per-level logits from the sentence too: what it says of the target's level ("on top of the brick", "on the table")
+    sentence_levels_alone: true  # (sentence_levels) those logits also learn the target's level on their own (their cross-entropy beside the cells')
     decode: mode         # (grounded) at inference: mode = the top anchor's box and the top cell's IK joints; mean = the attention-weighted box and expected joints
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression

@@ -4,6 +4,7 @@
     python -m bench.grounding_errors --checkpoint data/learning/<recipe>/models --max-samples 1500
     python -m bench.grounding_errors --max-samples 1500 --without-level-head --json /tmp/no-level.json
     python -m bench.grounding_errors --max-samples 1500 --without-sentence-levels --json /tmp/no-sentence.json
+    python -m bench.grounding_errors --max-samples 1500 --outline --json /tmp/outline.json
 
 For each validation sample (the shards' seeded order, as evaluate takes them) the model runs with
 its sentence; the grounded head's attention logits and cell logits are read at its output. The
@@ -26,6 +27,8 @@ from a geometry error (which cell of the right block), the two causes of a misse
 `--without-level-head` reads the cells without the level head's logits (level_features), the box's
 geometry alone: what the image's level evidence adds; `--without-sentence-levels` without the
 sentence's per-level logits (sentence_levels): what the sentence's word on the level adds.
+`--outline` shows a model trained on whole crops its crops grey outside the board region's outline
+(train.crop_outline) at inference: how much of its grounding errors the off-board pixels cause.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import argparse
 import sys
 from collections import Counter, defaultdict
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -70,12 +74,18 @@ def classify(attended: np.ndarray, target: np.ndarray, others: np.ndarray, cell:
 
 
 def attended_and_cells(
-    checkpoint: Path, max_samples: int, batch_size: int = 4, level_head: bool = True, sentence_levels: bool = True
+    checkpoint: Path,
+    max_samples: int,
+    batch_size: int = 4,
+    level_head: bool = True,
+    sentence_levels: bool = True,
+    outline: bool = False,
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any]:
     """Per validation sample: background, attended box, target box, the other blocks' boxes,
     argmax and true cell; with every background's camera in the model's frame and the board.
     `level_head` / `sentence_levels` False: the cells without the level head's / the sentence's
-    per-level logits (ablations at inference)."""
+    per-level logits (ablations at inference); `outline` True: the crops grey outside the region's
+    outline whether or not the model was trained so."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -100,6 +110,11 @@ def attended_and_cells(
             raise SystemExit(f"{checkpoint}: --without-sentence-levels: this model has none (sentence_levels)")
         model.visuomotor.sentence_level = None
     cfg = model.config
+    region = cfg.board_region()
+    if outline:
+        if region is None:
+            raise SystemExit(f"{checkpoint}: --outline: this model sees whole images, not board crops")
+        region = replace(region, outline=True)
     shards = ROOT / stage_paths("evaluate", ROOT / "dvc.yaml")["shards"]  # the workspace's, as evaluate reads them
     dataset = ShardDataset(
         shards,
@@ -108,7 +123,7 @@ def attended_and_cells(
         tokenizer=model.tokenizer,
         shuffle=False,
         rows=range(max_samples),
-        crop=cfg.board_region(),
+        crop=region,
     )
     captured: list[tuple[Any, ...]] = []
 
@@ -212,9 +227,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument(
         "--without-sentence-levels", action="store_true", help="the cells without the sentence's level logits"
     )
+    ap.add_argument("--outline", action="store_true", help="the crops grey outside the board region's outline")
     a = ap.parse_args(argv)
     rows, cameras, board = attended_and_cells(
-        a.checkpoint, a.max_samples, level_head=not a.without_level_head, sentence_levels=not a.without_sentence_levels
+        a.checkpoint,
+        a.max_samples,
+        level_head=not a.without_level_head,
+        sentence_levels=not a.without_sentence_levels,
+        outline=a.outline,
     )
     per_bg: dict[str, list[str]] = defaultdict(list)
     every = []
@@ -228,6 +248,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "samples": len(rows),
         "level_head": not a.without_level_head,
         "sentence_levels": not a.without_sentence_levels,
+        "outline_forced": a.outline,  # the model's own crop_outline holds in its config
         "all": overall,
         "per_background": per_background,
     }

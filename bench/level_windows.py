@@ -208,7 +208,7 @@ class SentencePrior:
         self.out = nn.Linear(int(language["d_model"]), levels)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
-        self.modules = nn.ModuleList([self.encoder, self.out])
+        self.parts = nn.ModuleList([self.encoder, self.out])
 
     def ids(self, sentences: Sequence[str]) -> tuple[Any, Any]:
         import torch
@@ -219,9 +219,9 @@ class SentencePrior:
         return tokens, tokens > 0
 
     def __call__(self, tokens: Any, mask: Any) -> Any:
-        x, m = self.encoder(tokens, mask)
-        m = m[..., None].to(x.dtype)
-        return self.out((x * m).sum(1) / m.sum(1).clamp(min=1))
+        from model.language import masked_mean
+
+        return self.out(masked_mean(*self.encoder(tokens, mask)))
 
     def fit(self, sentences: Sequence[str], y: Any, base: Any, epochs: int = 6, seed: int = 0) -> SentencePrior:
         """Cross-entropy of base + prior (base: fixed logits [N, levels], zeros for the sentence
@@ -230,9 +230,9 @@ class SentencePrior:
         from torch.nn import functional as F
 
         tokens, mask = self.ids(sentences)
-        opt = torch.optim.AdamW(self.modules.parameters(), 1e-3, weight_decay=1e-4)
+        opt = torch.optim.AdamW(self.parts.parameters(), 1e-3, weight_decay=1e-4)
         draw = torch.Generator().manual_seed(seed)
-        self.modules.train()
+        self.parts.train()
         for _ in range(epochs):
             perm = torch.randperm(len(y), generator=draw)
             for k in range(0, len(y) - 63, 64):
@@ -241,7 +241,7 @@ class SentencePrior:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-        self.modules.eval()
+        self.parts.eval()
         return self
 
     def logits(self, sentences: Sequence[str]) -> Any:

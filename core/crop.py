@@ -9,14 +9,16 @@ of a full stack (`levels` blocks), grown about its centre to the output's aspect
 
 Boxes map by that affine map and back; the crop's intrinsics follow from it (pixel centres map
 as cv2.resize maps them), so the crop is again a pinhole image with its own K, R and t. A crop box
-reaching past the image is filled with grey (the photo's lens edge, never a block).
+reaching past the image is filled with grey (the photo's lens edge, never a block). With the
+region's `outline`, so is every crop pixel outside the convex hull of the projected region (the
+board + margin up to a full stack), where no block can be: an off-board distractor, the room.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -34,14 +36,16 @@ class BoardRegion:
     side: float  # metres: squares * square_size
     height: float  # metres: levels * block_size
     margin: float  # metres around the squared area (a noisy block sticks out of its cell)
+    outline: bool = False  # crops show only the pixels inside the region's projected outline
 
     @classmethod
-    def from_board(cls, board: Mapping[str, Any], margin: float) -> BoardRegion:
+    def from_board(cls, board: Mapping[str, Any], margin: float, outline: bool = False) -> BoardRegion:
         """From params.yaml's `backgrounds.board` section."""
         return cls(
             side=float(board["squares"]) * float(board["square_size"]),
             height=float(board["levels"]) * float(board["block_size"]),
             margin=float(margin),
+            outline=bool(outline),
         )
 
     def corners(self) -> np.ndarray:
@@ -59,6 +63,8 @@ class Crop:
     sx: float
     sy: float
     size: tuple[int, int]  # (width, height) of the crop
+    # the region's outline (convex hull, crop pixel-centre coordinates): pixels outside it are FILL
+    outline: tuple[tuple[float, float], ...] | None = None
 
     def as_vector(self) -> np.ndarray:
         return np.array([self.x0, self.y0, self.sx, self.sy], np.float32)
@@ -95,8 +101,19 @@ class Crop:
         """A camera {K, R, t} of the image -> that of the crop (R, t unchanged)."""
         return {"K": self.intrinsics(cam["K"]), "R": np.asarray(cam["R"], float), "t": np.asarray(cam["t"], float)}
 
+    def inside(self) -> np.ndarray:
+        """(H, W) bool of the crop: True inside the outline (with a pixel's slack), everywhere without one."""
+        w, h = self.size
+        if self.outline is None:
+            return np.ones((h, w), bool)
+        mask = np.zeros((h, w), np.uint8)
+        points = np.round(np.asarray(self.outline) * 16).astype(np.int32)  # 4 fractional bits
+        cv2.fillConvexPoly(mask, points, 1, lineType=cv2.LINE_8, shift=4)
+        return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+
     def apply(self, image: np.ndarray) -> np.ndarray:
-        """The crop of an (H, W, C) uint8 image at `size` (area resampling; outside: FILL)."""
+        """The crop of an (H, W, C) uint8 image at `size` (area resampling; outside the image and
+        outside the outline: FILL)."""
         w, h = self.size
         cw, ch = w / self.sx, h / self.sy
         x0, y0 = int(round(self.x0)), int(round(self.y0))
@@ -106,16 +123,21 @@ class Crop:
         if any(pad):
             image = cv2.copyMakeBorder(image, *pad, cv2.BORDER_CONSTANT, value=(FILL,) * 3)
             x0, x1, y0, y1 = x0 + pad[2], x1 + pad[2], y0 + pad[0], y1 + pad[0]
-        return cv2.resize(image[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
+        out = cv2.resize(image[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
+        if self.outline is not None:
+            out[~self.inside()] = FILL
+        return out
 
 
 def board_crop(cam: Mapping[str, Any], image_size: Sequence[int], region: BoardRegion, size: Sequence[int]) -> Crop:
     """The crop of an image of `image_size` (W, H) seen by camera {K, R, t}: integer crop box
-    around the projected region, of the output's aspect ratio, output `size` (W, H)."""
+    around the projected region, of the output's aspect ratio, output `size` (W, H); with
+    `region.outline`, the region's projected outline in it."""
     T = np.eye(4)
     T[:3, :3] = np.asarray(cam["R"], float)
     T[:3, 3] = np.asarray(cam["t"], float).ravel()
-    uv = project(np.asarray(cam["K"], float), T, region.corners()) + 0.5  # pixel edges
+    centres = project(np.asarray(cam["K"], float), T, region.corners())  # pixel centres
+    uv = centres + 0.5  # pixel edges
     (ux0, uy0), (ux1, uy1) = uv.min(0), uv.max(0)
     w, h = int(size[0]), int(size[1])
     aspect = w / h
@@ -140,7 +162,11 @@ def board_crop(cam: Mapping[str, Any], image_size: Sequence[int], region: BoardR
     y0 = min(y0, int(math.floor(uy0)))
     x0 = max(x0, int(math.ceil(ux1)) - cw)
     y0 = max(y0, int(math.ceil(uy1)) - ch)
-    return Crop(float(x0), float(y0), w / cw, h / ch, (w, h))
+    crop = Crop(float(x0), float(y0), w / cw, h / ch, (w, h))
+    if not region.outline:
+        return crop
+    hull = cv2.convexHull(crop.points_to_crop(centres).astype(np.float32)).reshape(-1, 2)
+    return replace(crop, outline=tuple((float(u), float(v)) for u, v in hull))
 
 
 __all__ = ["BoardRegion", "Crop", "board_crop", "FILL"]

@@ -137,6 +137,7 @@ class VisuomotorConfig(Part):
     level_features: bool = rule(False, Bool())  # reach cell: per-level logits from the attended image features
     block_levels: bool = rule(False, Bool())  # level_features: the level head also learns every matched block's level
     sentence_levels: bool = rule(False, Bool())  # reach cell: per-level logits from the sentence too
+    sentence_levels_alone: bool = rule(False, Bool())  # sentence_levels: they also learn the target's level alone
 
     def check_values(self) -> None:
         if self.reach == "cell" and self.fusion != "grounded":
@@ -151,6 +152,8 @@ class VisuomotorConfig(Part):
             raise self.fail("block_levels", "trains the level head of level_features: level_features true")
         if self.sentence_levels and self.reach != "cell":
             raise self.fail("sentence_levels", "per-level logits are added to the cell head's: reach cell")
+        if self.sentence_levels_alone and not self.sentence_levels:
+            raise self.fail("sentence_levels_alone", "trains the sentence's per-level logits: sentence_levels true")
         if self.replay and self.feature_dim:
             raise self.fail("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
 
@@ -210,6 +213,7 @@ class ModelConfig(Part):
     head_depth: int = rule(4, Int(lo=1, hi=4))  # conv layers of the classification and regression heads
     crop: bool = False  # the model sees the board crop of each image (core.crop): params frame: board
     crop_margin: float = rule(0.02, Float(lo=0))  # metres around the board's squared area inside the crop
+    crop_outline: bool = rule(False, Bool())  # crop: grey outside the region's projected outline
     class_names: tuple[str, ...] = constant(CLASS_NAMES)
     anchors: AnchorConfig = AnchorConfig()
     smooth_l1_beta: float = rule(1.0 / 9.0, Float(lo=0, lo_open=True))  # keras-retinanet's sigma 3 (torchvision: 1)
@@ -233,13 +237,15 @@ class ModelConfig(Part):
             raise self.fail("class_names", "expected distinct names")
         if self.vocab_size < 2:
             raise self.fail("vocab_size", "vocabulary needs <pad> and <unk>")
+        if self.crop_outline and not self.crop:
+            raise self.fail("crop_outline", "the outline is the board crop's: frame board")
 
     def board_region(self) -> BoardRegion | None:
         """The region the board crop frames (core.crop), or None when the model sees whole images."""
         if not self.crop:
             return None
         b = self.board
-        return BoardRegion(b.squares * b.square_size, b.levels * b.block_size, self.crop_margin)
+        return BoardRegion(b.squares * b.square_size, b.levels * b.block_size, self.crop_margin, self.crop_outline)
 
     @property
     def uses_class_prior(self) -> bool:
@@ -338,7 +344,7 @@ def _added_keys(*keys: str) -> dict[str, Any]:
 
 # Written to the flat dict only where set (not their default), so that a config which does not use
 # them keeps the checkpoint bytes and the resume fingerprint it had before they existed.
-ADDED_KEYS = _added_keys("level_features", "block_levels", "sentence_levels")
+ADDED_KEYS = _added_keys("crop_outline", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
 
 
 def _convert(kind: Any, value: Any, key: str) -> Any:

@@ -18,7 +18,9 @@ joints.
             (+ level(attended features)[z], level_features: how high the target stands, read from the
               image; the box alone cannot tell a block on a block from one a cell further back)
             (+ sentence_level(sentence)[z], sentence_levels: what the sentence says of it, "the box
-              on top of the brick" against "the box on the table")
+              on top of the brick" against "the box on the table"; sentence_levels_alone: those
+              logits also learn the target's level on their own, a prior whose weight does not
+              shrink where the level head is surer on the training cameras than on new ones)
     joints  = softmax(cells) @ IK table                    the IK table's normalised joints per cell, so
                                                             that a right cell gives the label exactly
             | IK table[argmax cells]                       (decode 'mode': the joints of one cell, which
@@ -28,7 +30,8 @@ joints.
 Loss: MSE on the joints (and, reach 'cell', the cross-entropy of the target's cell) plus the
 grounding loss, -log of the attention mass on the anchors that match the target's box (the
 shards' `target_box`), so the attention is supervised directly; with class_prior, the
-cross-entropy of q against the target's class.
+cross-entropy of q against the target's class; with sentence_levels_alone, the cross-entropy of
+the sentence's per-level logits alone against the target's level.
 Replay (training only): the MLP also fits `replay_batch` (true target box, camera, joints, cell)
 rows drawn from the last `replay` training samples seen, so that it learns the box-to-joints
 geometry from many samples per step rather than from the batch's two.
@@ -45,6 +48,7 @@ from torch.nn import functional as F
 from torchvision.ops import box_iou
 
 from model.config import DECODES
+from model.language import masked_mean
 
 CAMERA_FEATURES = 16  # fx, fy, cx, cy, R (board -> camera, row-major), t: model.data.camera_vector
 
@@ -150,6 +154,7 @@ class GroundedReachHead(nn.Module):
         level_features: bool = False,
         block_levels: bool = False,
         sentence_levels: bool = False,
+        sentence_levels_alone: bool = False,
     ):
         super().__init__()
         if decode not in DECODES:
@@ -179,6 +184,9 @@ class GroundedReachHead(nn.Module):
         self.block_levels = bool(block_levels)
         if sentence_levels and reach != "cell":
             raise ValueError("sentence_levels add per-level logits to the cells: they need reach 'cell'")
+        if sentence_levels_alone and not sentence_levels:
+            raise ValueError("sentence_levels_alone trains the sentence's per-level logits: it needs sentence_levels")
+        self.sentence_levels_alone = bool(sentence_levels_alone)
         if reach == "cell":
             if not camera:
                 raise ValueError("the cell head needs the camera")
@@ -221,14 +229,19 @@ class GroundedReachHead(nn.Module):
 
     def sentence_vector(self, encoding: Tensor, mask: Tensor) -> Tensor:
         """The sentence [B, d_model]: the masked mean of its token encodings, projected."""
-        m = mask[..., None].to(encoding.dtype)
-        return torch.tanh(self.sentence((encoding * m).sum(1) / m.sum(1).clamp(min=1)))
+        return torch.tanh(self.sentence(masked_mean(encoding, mask)))
 
     def named_class_logits(self, encoding: Tensor, mask: Tensor) -> Tensor:
         """Logits [B, classes] of the class the sentence names (class_prior)."""
         if self.named_class is None:
             raise ValueError("named_class_logits: this head has no class prior")
         return self.named_class(self.sentence_vector(encoding, mask))
+
+    def sentence_level_logits(self, encoding: Tensor, mask: Tensor) -> Tensor:
+        """Per-level logits [B, levels] of the target from the sentence alone (sentence_levels)."""
+        if self.sentence_level is None:
+            raise ValueError("sentence_level_logits: this head has no sentence levels (sentence_levels)")
+        return self.sentence_level(self.sentence_vector(encoding, mask))
 
     def class_prior(self, s: Tensor, class_logits: Tensor) -> Tensor:
         """w log sum_c q(c | s) p_a(c) [B, N]: the detector's (detached) score at every anchor for
@@ -450,6 +463,11 @@ class GroundedReachHead(nn.Module):
     def cell_loss(cell_logits: Tensor, cells: Tensor) -> Tensor:
         """Cross-entropy of the target's cell index (x * squares * levels + y * levels + z)."""
         return F.cross_entropy(cell_logits, cells)
+
+    def sentence_level_loss(self, level_logits: Tensor, cells: Tensor) -> Tensor:
+        """Cross-entropy of the sentence's per-level logits alone (sentence_level_logits) against the
+        level of the target's cell (grid order x, y, z: z = cell mod levels)."""
+        return F.cross_entropy(level_logits, cells % self.levels)
 
     @staticmethod
     def named_class_loss(named_logits: Tensor, labels: Tensor) -> Tensor:

@@ -6,6 +6,12 @@ import torch
 from torch import Tensor, nn
 
 
+def masked_mean(encoding: Tensor, mask: Tensor) -> Tensor:
+    """The mean [B, d_model] of each sentence's token encodings [B, L, d_model] where mask [B, L] holds."""
+    m = mask[..., None].to(encoding.dtype)
+    return (encoding * m).sum(1) / m.sum(1).clamp(min=1)
+
+
 class LanguageEncoder(nn.Module):
     """Token + learned position embeddings through `torch.nn.TransformerEncoder`.
 

@@ -128,15 +128,16 @@ class VisuomotorRetinaNet(RetinaNet):
         camera: Tensor | None = None,
         target_boxes: Tensor | None = None,
         class_logits: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, list[Tensor] | None]:
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None, list[Tensor] | None, Tensor | None]:
         """(normalised joints, grounding logits, cell logits, logits of the class the sentence
-        names, the grounding tower's hidden maps; each None where the head has none) from the
+        names, the grounding tower's hidden maps, the sentence's own per-level logits where
+        sentence_levels_alone trains them; each None where the head has none) from the
         pyramid and the sentence: the
         visuomotor head on its own, so that one image's features serve several sentences.
         class_logits: the detector's, read by the grounded head's class prior."""
         encoding, mask = self.language(tokens, token_mask)
         if not self.grounded:
-            return self.visuomotor(features, encoding, mask, camera), None, None, None, None
+            return self.visuomotor(features, encoding, mask, camera), None, None, None, None, None
         if anchors is None:
             raise ValueError("the grounded head needs the anchors")
         if self.loss_weights.reg > 0 and regression is not None:
@@ -147,7 +148,8 @@ class VisuomotorRetinaNet(RetinaNet):
         head = cast(GroundedReachHead, self.visuomotor)
         joints, logits, cells, hidden = head(features, encoding, mask, boxes, camera, target_boxes, class_logits)
         named = head.named_class_logits(encoding, mask) if head.named_class is not None else None
-        return joints, logits, cells, named, hidden
+        said = head.sentence_level_logits(encoding, mask) if head.sentence_levels_alone else None
+        return joints, logits, cells, named, hidden, said
 
     def forward(
         self,
@@ -208,7 +210,7 @@ class VisuomotorRetinaNet(RetinaNet):
             joints_pred = None
             if reach:
                 assert tokens is not None and token_mask is not None and joints is not None  # checked and set above
-                joints_pred, logits, cell_logits, named, hidden = self.reach(
+                joints_pred, logits, cell_logits, named, hidden, said = self.reach(
                     features,
                     anchors,
                     outputs.get("bbox_regression"),
@@ -219,6 +221,7 @@ class VisuomotorRetinaNet(RetinaNet):
                     outputs.get("cls_logits"),
                 )
                 losses["vis"] = self.visuomotor.compute_loss(joints_pred, joints)
+                grounded = cast(GroundedReachHead, self.visuomotor)  # where the outputs below are not None
                 if cell_logits is not None:
                     if target_cells is None:
                         raise ValueError("training the cell head needs target_cells")
@@ -226,27 +229,27 @@ class VisuomotorRetinaNet(RetinaNet):
                 if logits is not None and w.ground > 0:
                     # logits come from the grounded head only, which gets anchors; target_boxes checked above
                     assert anchors is not None and target_boxes is not None
-                    grounded = cast(GroundedReachHead, self.visuomotor)
                     losses["ground"] = grounded.grounding_loss(logits, anchors, target_boxes)
                     if named is not None:
                         if target_labels is None:
                             raise ValueError("training the class prior needs target_labels")
                         losses["named"] = grounded.named_class_loss(named, target_labels)
-                if hidden is not None and cast(GroundedReachHead, self.visuomotor).block_levels:
+                if said is not None:
+                    assert target_cells is not None  # the cell head's loss above needs them
+                    losses["sentence_level"] = grounded.sentence_level_loss(said, target_cells)
+                if hidden is not None and grounded.block_levels:
                     assert anchors is not None  # the grounded head always gets anchors
                     if targets is None or any("levels" not in t for t in targets):
                         raise ValueError("training block_levels needs every target's block levels (targets' 'levels')")
-                    losses["level"] = cast(GroundedReachHead, self.visuomotor).block_level_loss(
+                    losses["level"] = grounded.block_level_loss(
                         hidden, matched if detect else self.match(targets, anchors), [t["levels"] for t in targets]
                     )
                 if self.grounded and target_boxes is not None:
-                    replay = cast(GroundedReachHead, self.visuomotor).replay_loss(
-                        target_boxes, camera, joints, target_cells
-                    )
+                    replay = grounded.replay_loss(target_boxes, camera, joints, target_cells)
                     if replay is not None:
                         losses["replay"] = replay
             weight = {"reg": w.reg, "cls": w.cls, "vis": w.vis, "ground": w.ground, "replay": w.vis, "cell": w.vis}
-            weight["level"] = w.vis
+            weight["level"] = weight["sentence_level"] = w.vis
             weight["named"] = w.ground
             # a Tensor, not sum()'s start 0: at least one task is on (set_loss_weights)
             losses["total"] = cast(Tensor, sum(weight[k] * v for k, v in losses.items()))
@@ -314,6 +317,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             level_features=vm.level_features,
             block_levels=vm.block_levels,
             sentence_levels=vm.sentence_levels,
+            sentence_levels_alone=vm.sentence_levels_alone,
         )
     else:
         visuomotor = VisuomotorHead(

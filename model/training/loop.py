@@ -35,7 +35,7 @@ from model.vocab import Tokenizer
 STAGE = "train"
 
 
-LOSS_KEYS = ("reg", "cls", "vis", "cell", "level", "ground", "named", "replay", "total")
+LOSS_KEYS = ("reg", "cls", "vis", "cell", "level", "sentence_level", "ground", "named", "replay", "total")
 
 
 def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.PathLike) -> Tokenizer:

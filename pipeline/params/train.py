@@ -54,7 +54,7 @@ SECTION: dict[str, Spec] = {
             "pretrained": Nullable(Text()),
             **rules_of(MODEL, "norm", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
             "frame": Choice(FRAMES),
-            **rules_of(MODEL, "crop_margin", "input_size", "size_divisible"),
+            **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
             "iterations": Int(lo=1),
             "batch_size": Int(lo=1),
             "precision": Choice(PRECISIONS),
@@ -90,7 +90,7 @@ SECTION: dict[str, Spec] = {
                 rules_of(
                     VISUOMOTOR,
                     *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
-                    *("decode", "level_features", "block_levels", "sentence_levels", "camera"),
+                    *("decode", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone", "camera"),
                     *("visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
                 )
             ),

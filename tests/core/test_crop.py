@@ -8,7 +8,7 @@ import pytest
 from core.board import Board
 from core.camera import board_to_camera as board_to_cv
 from core.camera import project, scale_intrinsics
-from core.crop import BoardRegion, Crop, board_crop
+from core.crop import FILL, BoardRegion, Crop, board_crop
 
 BOARD = {"squares": 8, "square_size": 0.03, "levels": 8, "block_size": 0.026}
 SIZE = (990, 540)
@@ -101,3 +101,24 @@ def test_a_crop_box_past_the_image_is_filled_not_shifted() -> None:
     out = crop.apply(np.full((100, 100, 3), 255, np.uint8))
     assert out.shape == (60, 100, 3)
     assert out[0, 0, 0] < 255 and out[-1, -1, 0] < 255 and out[40, 50, 0] == 255
+
+
+@pytest.mark.parametrize("k", range(7))
+def test_the_outline_keeps_the_board_and_any_stack_and_greys_the_rest(k: int) -> None:
+    """With the region's outline every pixel a block on any cell can cover (the board up to a full
+    stack) keeps its value; the crop's pixels outside the outline are grey; without it, none."""
+    cam = cameras()[k]
+    region = BoardRegion.from_board(BOARD, 0.015, outline=True)
+    crop = board_crop(cam, SIZE, region, OUT)
+    plain = board_crop(cam, SIZE, BoardRegion.from_board(BOARD, 0.015), OUT)
+    assert crop.as_vector().tolist() == plain.as_vector().tolist() and plain.outline is None
+    assert crop.outline is not None and len(crop.outline) >= 4
+    inside = crop.inside()
+    uv = np.round(crop.points_to_crop(project(cam["K"], T_of(cam), stack_points()))).astype(int)
+    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < OUT[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < OUT[1])]
+    assert len(uv) and inside[uv[:, 1], uv[:, 0]].all()
+    assert 0.2 < inside.mean() < 1.0  # the crop's corners lie outside the outline
+    image = np.random.default_rng(k).integers(0, 256, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
+    out, whole = crop.apply(image), plain.apply(image)  # whole: grey only past the image's edge
+    assert (out[inside] == whole[inside]).all() and (out[~inside] == FILL).all()
+    assert (whole[~inside] != FILL).any() and plain.inside().all()

@@ -92,7 +92,9 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
     # an added key is written where it differs from its default: params.yaml sets level_features
-    assert [key for key in flat if key in ADDED_KEYS] == ["level_features", "block_levels", "sentence_levels"]
+    assert [key for key in flat if key in ADDED_KEYS] == [
+        *("crop_outline", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
+    ]
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
         value = dotted(train, where)
@@ -122,16 +124,28 @@ def test_the_defaults_flat_dict_and_its_fingerprint_text_are_todays() -> None:
 
 def test_an_added_key_is_written_where_set_and_read_back() -> None:
     vm = VisuomotorConfig(
-        fusion="grounded", camera=True, reach="cell", level_features=True, block_levels=True, sentence_levels=True
+        fusion="grounded",
+        camera=True,
+        reach="cell",
+        level_features=True,
+        block_levels=True,
+        sentence_levels=True,
+        sentence_levels_alone=True,
     )
-    cfg = ModelConfig(visuomotor=vm)
+    cfg = ModelConfig(visuomotor=vm, crop=True, crop_outline=True)
     flat = cfg.to_dict()
     assert flat["level_features"] is True and flat["block_levels"] is True and flat["sentence_levels"] is True
+    assert flat["sentence_levels_alone"] is True and flat["crop_outline"] is True
     assert list(flat) == [key for key, _, _ in FLAT_KEYS]  # in their places, after decode
     assert ModelConfig.from_dict(json.loads(json.dumps(flat))) == cfg
     assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig()).to_dict()
+    assert "crop_outline" not in replace(cfg, crop_outline=False).to_dict()
+    with pytest.raises(ValueError, match="crop_outline"):
+        replace(cfg, crop=False)
     assert "block_levels" not in replace(cfg, visuomotor=replace(vm, block_levels=False)).to_dict()
-    assert "sentence_levels" not in replace(cfg, visuomotor=replace(vm, sentence_levels=False)).to_dict()
+    alone_off = replace(vm, sentence_levels_alone=False)
+    assert "sentence_levels_alone" not in replace(cfg, visuomotor=alone_off).to_dict()
+    assert "sentence_levels" not in replace(cfg, visuomotor=replace(alone_off, sentence_levels=False)).to_dict()
 
 
 def test_the_parts_mirror_params_train() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 
 from model.data import camera_vector
 from model.grounding import GroundedReachHead
@@ -189,6 +190,30 @@ def test_sentence_levels_add_the_sentences_level_logits_to_the_image_ones_and_le
     assert only.level is None and only.level_logits(feats, s) is not None
     with pytest.raises(ValueError, match="reach 'cell'"):
         head(sentence_levels=True)
+
+
+def test_sentence_levels_alone_score_the_sentence_alone_and_add_no_weights() -> None:
+    """sentence_level_logits: the sentence's layer on the projected sentence vector; the loss is the
+    cross-entropy against the cell's level (z fastest in the grid order); no weights are added, so
+    the head draws the same initial ones."""
+    torch.manual_seed(0)
+    plain = head(reach="cell", sentence_levels=True)
+    torch.manual_seed(0)
+    h = head(reach="cell", sentence_levels=True, sentence_levels_alone=True)
+    assert h.sentence_levels_alone and not plain.sentence_levels_alone
+    shared = plain.state_dict()
+    assert h.state_dict().keys() == shared.keys() and all(torch.equal(v, shared[k]) for k, v in h.state_dict().items())
+    assert h.sentence_level is not None
+    torch.nn.init.normal_(h.sentence_level.weight)
+    encoding, mask = torch.randn(2, 5, 8), torch.tensor([[1, 1, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    said = h.sentence_level_logits(encoding, mask)
+    torch.testing.assert_close(said, h.sentence_level(h.sentence_vector(encoding, mask)))
+    cells = torch.tensor([(2 * 8 + 3) * 8 + 1, (7 * 8 + 0) * 8 + 5])
+    torch.testing.assert_close(h.sentence_level_loss(said, cells), F.cross_entropy(said, torch.tensor([1, 5])))
+    with pytest.raises(ValueError, match="needs sentence_levels"):
+        head(reach="cell", sentence_levels_alone=True)
+    with pytest.raises(ValueError, match="no sentence levels"):
+        head(reach="cell").sentence_level_logits(encoding, mask)
 
 
 def test_the_cell_head_learns_from_replay_and_its_loss_includes_the_cell() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torchvision
+from torch.nn import functional as F
 
 from core.blocks import CLASS_NAMES
 from core.errors import InputError
@@ -162,6 +163,7 @@ def test_config_round_trip_and_errors():
             "loss": {"reg": 0},
             "pyramid_levels": 5,
             "frame": "image",
+            "crop_outline": False,
             "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": False},
             "visuomotor": {
                 "fusion": "pooled",
@@ -169,6 +171,7 @@ def test_config_round_trip_and_errors():
                 "level_features": False,
                 "block_levels": False,
                 "sentence_levels": False,
+                "sentence_levels_alone": False,
             },
         },
     )
@@ -235,6 +238,7 @@ def test_group_norm_everywhere_and_scaled_anchors():
             "fpn_channels": 64,
             "pyramid_levels": 5,
             "frame": "image",
+            "crop_outline": False,
             "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": True},
         },
     )
@@ -345,3 +349,35 @@ def test_block_levels_add_the_level_loss_of_every_matched_block():
     assert model.visuomotor.level[-1].weight.grad.abs().sum() > 0  # zero at the start: its last layer learns first
     with pytest.raises(ValueError, match="levels"):
         model(images, tokens, mask, targets, joints, **kw)
+
+
+def test_sentence_levels_alone_add_the_cross_entropy_of_the_sentences_level_logits():
+    """With sentence_levels_alone the training losses hold `sentence_level` (weighted as the joints):
+    the sentence's per-level logits alone against the target cell's level (cell mod levels); the
+    sentence's layer learns from it even where the cells' loss gives it nothing."""
+    torch.manual_seed(0)
+    common = {"fusion": "grounded", "camera": True, "norm": "group", "fpn_channels": 32, "loss_ground": 1.0}
+    cfg = tiny(**common, reach="cell", sentence_levels=True, sentence_levels_alone=True)
+    model = build_model(cfg).train()
+    model.visuomotor.set_cell_joints(torch.rand(cfg.num_cells, 6))
+    images, tokens, mask, targets, joints = batch()
+    target_boxes = torch.tensor([[10.0, 20.0, 60.0, 70.0], [100.0, 30.0, 140.0, 90.0]])
+    cells = torch.tensor([3, 70])  # levels 3 and 6
+    kw = {"camera": _camera(2), "target_boxes": target_boxes, "target_cells": cells}
+    losses, _ = model(images, tokens, mask, targets, joints, **kw)
+    # zero at the start: every level alike
+    torch.testing.assert_close(losses["sentence_level"], torch.log(torch.tensor(8.0)))
+    parts = ("reg", "cls", "vis", "cell", "sentence_level", "ground")
+    assert torch.allclose(losses["total"], sum(losses[k] for k in parts))
+    head = model.visuomotor
+    said = head.sentence_level_logits(*model.language(tokens, mask))
+    torch.testing.assert_close(head.sentence_level_loss(said, cells), F.cross_entropy(said, torch.tensor([3, 6])))
+    losses["sentence_level"].backward()
+    assert head.sentence_level.weight.grad is not None and head.sentence_level.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="target_cells"):
+        model(images, tokens, mask, targets, joints, camera=_camera(2), target_boxes=target_boxes)
+    plain = build_model(tiny(**common, reach="cell", sentence_levels=True)).train()
+    plain.visuomotor.set_cell_joints(torch.rand(cfg.num_cells, 6))
+    assert "sentence_level" not in plain(images, tokens, mask, targets, joints, **kw)[0]
+    with pytest.raises(ValueError, match="sentence_levels"):
+        build_model(tiny(**common, reach="cell", sentence_levels_alone=True))

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from core.crop import board_crop
@@ -19,7 +20,8 @@ from tests.fixtures.evaluate import make_inputs
 from tests.fixtures.project import tiny_config
 
 
-def test_predict_on_the_full_image_gives_the_joints_of_the_pipelines_crop_path(tmp_path: Path) -> None:
+@pytest.mark.parametrize("outline", [False, True])
+def test_predict_on_the_full_image_gives_the_joints_of_the_pipelines_crop_path(tmp_path: Path, outline: bool) -> None:
     import pyarrow.parquet as pq
 
     from core.shards import shard_files
@@ -35,6 +37,7 @@ def test_predict_on_the_full_image_gives_the_joints_of_the_pipelines_crop_path(t
         reach="cell",
         camera=True,
         crop=True,
+        crop_outline=outline,
         image_size=(192, 112),
         pyramid_levels=3,
         head_depth=2,
@@ -51,6 +54,7 @@ def test_predict_on_the_full_image_gives_the_joints_of_the_pipelines_crop_path(t
 
     ds = ShardDataset(shard_dir, "val", input_size=cfg.input_size, tokenizer=tok, crop=cfg.board_region())
     item = next(iter(ds))
+    assert all((c.outline is not None) is outline for c in ds.crops.values())
     batch = collate([item])
     with torch.inference_mode():
         dets, joints = model(list(batch["image"]), batch["tokens"], batch["token_mask"], camera=batch["camera"])

@@ -63,11 +63,13 @@ PAPER_PROFILE: dict[str, str] = {
     "train.pyramid_levels": "5",
     "train.head_depth": "4",
     "train.frame": "image",
+    "train.crop_outline": "false",  # the outline is the board crop's
     "train.visuomotor.fusion": "paper",
     "train.visuomotor.reach": "regress",
     "train.visuomotor.level_features": "false",  # per-level logits belong to the cell head
     "train.visuomotor.block_levels": "false",
     "train.visuomotor.sentence_levels": "false",
+    "train.visuomotor.sentence_levels_alone": "false",
     "train.visuomotor.camera": "false",
     "train.visuomotor.hidden": "[900,900]",
     "train.loss.reg": "1",

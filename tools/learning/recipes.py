@@ -24,6 +24,7 @@ PRE_PRIOR: dict[str, Any] = {
 # paper's anchors scaled, FPN 128, 4-layer heads, batch 2, the grounded head regressing the joints.
 CPU_V1: dict[str, Any] = {
     "train.frame": "image",
+    "train.crop_outline": False,  # the outline is the board crop's
     "train.input_size": [496, 272],
     "train.pyramid_levels": 5,
     "train.head_depth": 4,
@@ -261,6 +262,18 @@ RECIPES = {name: (what, {**BEFORE_SENTENCE_LEVELS, **overrides}) for name, (what
 RECIPES["sentence-levels-seed1"] = (
     "params.yaml's recipe (cpu-profile-v7: sentence_levels) with train.seed 1: the second seed of the winner",
     {"train.seed": 1},
+)
+# Every recipe recorded before crop_outline and visuomotor.sentence_levels_alone (issue 19,
+# thirteenth session: cpu-profile-v8) trained without them
+BEFORE_V8: dict[str, Any] = {"train.crop_outline": False, "train.visuomotor.sentence_levels_alone": False}
+RECIPES = {name: (what, {**BEFORE_V8, **overrides}) for name, (what, overrides) in RECIPES.items()}
+RECIPES["v8-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v8: sentence_levels_alone) with train.seed 1: its second seed",
+    {"train.seed": 1},
+)
+RECIPES["crop-outline"] = (
+    "params.yaml's recipe (cpu-profile-v8) with train.crop_outline: the crops grey outside the board region's outline",
+    {"train.crop_outline": True},
 )
 
 
