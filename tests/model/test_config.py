@@ -93,7 +93,7 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
     # an added key is written where it differs from its default: params.yaml sets level_features
     assert [key for key in flat if key in ADDED_KEYS] == [
-        *("crop_outline", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
+        *("level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
     ]
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
@@ -199,7 +199,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 10 + 3 + 6 + 16 + 4
+    assert checked == 11 + 3 + 6 + 17 + 4
 
 
 @pytest.mark.parametrize(
