@@ -178,7 +178,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     level_features: true  # (reach cell) per-level logits from the attended image features: how high the target stands (the box alone cannot tell a block on a block from one a cell further back)
     block_levels: true   # (level_features) the level head also learns the level of every block the detector's anchors match (shards' cells), not only the target's
     sentence_levels: true   # (reach cell) per-level logits from the sentence too: what it says of the target's level ("on top of the brick", "on the table")
-    sentence_levels_alone: true  # (sentence_levels) those logits also learn the target's level on their own (their cross-entropy beside the cells')
+    sentence_levels_alone: false  # (sentence_levels) those logits also learn the target's level on their own (their cross-entropy beside the cells')
     decode: mode         # (grounded) at inference: mode = the top anchor's box and the top cell's IK joints; mean = the attention-weighted box and expected joints
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression

@@ -92,9 +92,7 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
     # an added key is written where it differs from its default: params.yaml sets level_features
-    assert [key for key in flat if key in ADDED_KEYS] == [
-        *("level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
-    ]
+    assert [key for key in flat if key in ADDED_KEYS] == ["level_features", "block_levels", "sentence_levels"]
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
         value = dotted(train, where)

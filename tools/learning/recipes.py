@@ -263,16 +263,14 @@ RECIPES["sentence-levels-seed1"] = (
     "params.yaml's recipe (cpu-profile-v7: sentence_levels) with train.seed 1: the second seed of the winner",
     {"train.seed": 1},
 )
-# Every recipe recorded before crop_outline and visuomotor.sentence_levels_alone (issue 19,
-# thirteenth session: cpu-profile-v8) trained without them
-BEFORE_V8: dict[str, Any] = {"train.crop_outline": False, "train.visuomotor.sentence_levels_alone": False}
-RECIPES = {name: (what, {**BEFORE_V8, **overrides}) for name, (what, overrides) in RECIPES.items()}
-RECIPES["v8-seed1"] = (
-    "params.yaml's recipe (cpu-profile-v8: sentence_levels_alone) with train.seed 1: its second seed",
-    {"train.seed": 1},
+# Issue 19, thirteenth session (params.yaml keeps both off; the recipes before them trained without them)
+RECIPES["sentence-levels-alone"] = (
+    "params.yaml's recipe (cpu-profile-v7) with visuomotor.sentence_levels_alone: the sentence's level logits "
+    "also learn the target's level alone (run through dvc repro)",
+    {"train.visuomotor.sentence_levels_alone": True},
 )
 RECIPES["crop-outline"] = (
-    "params.yaml's recipe (cpu-profile-v8) with train.crop_outline: the crops grey outside the board region's outline",
+    "params.yaml's recipe (cpu-profile-v7) with train.crop_outline: the crops grey outside the board region's outline",
     {"train.crop_outline": True},
 )
 
