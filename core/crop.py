@@ -48,6 +48,14 @@ class BoardRegion:
             outline=bool(outline),
         )
 
+    @classmethod
+    def of_train(cls, train: Mapping[str, Any], board: Mapping[str, Any]) -> BoardRegion | None:
+        """The region params.yaml's `train` section frames (`crop_margin`, `crop_outline`), None
+        where the model sees whole images (`frame: image`)."""
+        if train["frame"] != "board":
+            return None
+        return cls.from_board(board, float(train["crop_margin"]), bool(train["crop_outline"]))
+
     def corners(self) -> np.ndarray:
         """(8, 3) board-frame corners of the region's box."""
         lo, hi = -self.margin, self.side + self.margin

@@ -63,11 +63,7 @@ def run(
         seed=settings.seed,
         batch_size=settings.batch_size,
         rows=rows,
-        crop=(
-            BoardRegion.from_board(board, float(section["crop_margin"]), section["crop_outline"])
-            if section["frame"] == "board"
-            else None
-        ),
+        crop=BoardRegion.of_train(section, board),
     )
     if rows is not None and dist.main:
         log.info(f"train.samples {settings.samples}: the first {len(rows)} of the {n_train} training samples")

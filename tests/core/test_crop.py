@@ -122,3 +122,9 @@ def test_the_outline_keeps_the_board_and_any_stack_and_greys_the_rest(k: int) ->
     out, whole = crop.apply(image), plain.apply(image)  # whole: grey only past the image's edge
     assert (out[inside] == whole[inside]).all() and (out[~inside] == FILL).all()
     assert (whole[~inside] != FILL).any() and plain.inside().all()
+
+
+def test_the_train_section_gives_the_region_it_frames() -> None:
+    train = {"frame": "board", "crop_margin": 0.015, "crop_outline": True}
+    assert BoardRegion.of_train(train, BOARD) == BoardRegion(0.24, 8 * 0.026, 0.015, outline=True)
+    assert BoardRegion.of_train({**train, "frame": "image"}, BOARD) is None
