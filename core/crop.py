@@ -63,6 +63,18 @@ class BoardRegion:
 
 
 @dataclass(frozen=True)
+class CropJitter:
+    """How far a training crop's box may move (jittered_crop): scale by up to 1 +- `scale`, shift
+    by up to `shift` of its size on each axis. Both 0: the board crop as it is."""
+
+    scale: float
+    shift: float
+
+    def __bool__(self) -> bool:
+        return bool(self.scale or self.shift)
+
+
+@dataclass(frozen=True)
 class Crop:
     """One image's crop: u_crop = (u - x0) * sx, v_crop = (v - y0) * sy (pixel edges)."""
 
@@ -141,10 +153,7 @@ def board_crop(cam: Mapping[str, Any], image_size: Sequence[int], region: BoardR
     """The crop of an image of `image_size` (W, H) seen by camera {K, R, t}: integer crop box
     around the projected region, of the output's aspect ratio, output `size` (W, H); with
     `region.outline`, the region's projected outline in it."""
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(cam["R"], float)
-    T[:3, 3] = np.asarray(cam["t"], float).ravel()
-    centres = project(np.asarray(cam["K"], float), T, region.corners())  # pixel centres
+    centres = region_centres(cam, region)
     uv = centres + 0.5  # pixel edges
     (ux0, uy0), (ux1, uy1) = uv.min(0), uv.max(0)
     w, h = int(size[0]), int(size[1])
@@ -170,11 +179,57 @@ def board_crop(cam: Mapping[str, Any], image_size: Sequence[int], region: BoardR
     y0 = min(y0, int(math.floor(uy0)))
     x0 = max(x0, int(math.ceil(ux1)) - cw)
     y0 = max(y0, int(math.ceil(uy1)) - ch)
-    crop = Crop(float(x0), float(y0), w / cw, h / ch, (w, h))
+    return _with_outline(Crop(float(x0), float(y0), w / cw, h / ch, (w, h)), centres, region)
+
+
+def region_centres(cam: Mapping[str, Any], region: BoardRegion) -> np.ndarray:
+    """(8, 2) pixel centres of the region's corners in the image of camera {K, R, t}."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(cam["R"], float)
+    T[:3, 3] = np.asarray(cam["t"], float).ravel()
+    return project(np.asarray(cam["K"], float), T, region.corners())
+
+
+def _with_outline(crop: Crop, centres: np.ndarray, region: BoardRegion) -> Crop:
+    """`crop` with the region's projected outline where `region.outline` asks for one."""
     if not region.outline:
         return crop
     hull = cv2.convexHull(crop.points_to_crop(centres).astype(np.float32)).reshape(-1, 2)
     return replace(crop, outline=tuple((float(u), float(v)) for u, v in hull))
 
 
-__all__ = ["BoardRegion", "Crop", "board_crop", "FILL"]
+def jittered_crop(
+    crop: Crop,
+    cam: Mapping[str, Any],
+    region: BoardRegion,
+    keep: Any,
+    jitter: CropJitter,
+    rng: np.random.Generator,
+) -> Crop:
+    """A training image's crop box, scaled by a factor drawn log-uniformly in [1 / (1 + scale),
+    1 + scale] and shifted by up to `shift` of its size on each axis, at the same output size, so
+    that the model sees new intrinsics (its camera follows from the crop, as a board crop's).
+    `keep` [N, 4] (image pixels, x1 y1 x2 y2): boxes that stay wholly inside (the sample's blocks):
+    the scale grows and the shift shrinks as far as they need. Integer crop boxes, as board_crop's."""
+    w, h = crop.size
+    aspect = w / h
+    cw0, ch0 = w / crop.sx, h / crop.sy
+    b = np.asarray(keep, np.float64).reshape(-1, 4)
+    if len(b):
+        (kx0, ky0), (kx1, ky1) = b[:, :2].min(0), b[:, 2:].max(0)
+    else:
+        kx0, ky0, kx1, ky1 = crop.x0 + cw0 / 2, crop.y0 + ch0 / 2, crop.x0 + cw0 / 2, crop.y0 + ch0 / 2
+    scale = float(np.exp(rng.uniform(-1.0, 1.0) * np.log1p(jitter.scale)))
+    shift = rng.uniform(-0.5, 0.5, size=2) * (2 * jitter.shift)
+    need_w = math.ceil(kx1) - math.floor(kx0) + 2  # the kept boxes, a pixel of slack a side
+    need_h = math.ceil(ky1) - math.floor(ky0) + 2
+    cw = max(int(math.ceil(cw0 * scale)), need_w, int(math.ceil(need_h * aspect)))
+    ch = max(int(round(cw / aspect)), need_h)
+    x0 = crop.x0 + (cw0 - cw) / 2 + shift[0] * cw
+    y0 = crop.y0 + (ch0 - ch) / 2 + shift[1] * ch
+    x0 = int(math.floor(min(max(x0, math.ceil(kx1) + 1 - cw), math.floor(kx0) - 1)))
+    y0 = int(math.floor(min(max(y0, math.ceil(ky1) + 1 - ch), math.floor(ky0) - 1)))
+    return _with_outline(Crop(float(x0), float(y0), w / cw, h / ch, (w, h)), region_centres(cam, region), region)
+
+
+__all__ = ["BoardRegion", "Crop", "CropJitter", "board_crop", "jittered_crop", "region_centres", "FILL"]

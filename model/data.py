@@ -36,7 +36,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from core.crop import BoardRegion, Crop, board_crop
+from core.crop import BoardRegion, Crop, CropJitter, board_crop, jittered_crop
 from core.errors import InputError
 from core.files import file_sha256
 from core.rng import rng_for
@@ -213,6 +213,7 @@ class ShardDataset(IterableDataset):
         verify: str = "size",
         rows: Sequence[int] | None = None,
         crop: BoardRegion | None = None,
+        crop_jitter: CropJitter | None = None,
     ):
         super().__init__()
         if verify not in ("size", "hash"):
@@ -238,6 +239,10 @@ class ShardDataset(IterableDataset):
         # camera with it; the item's `crop` maps boxes back to the stored image
         self.crops: dict[str, Crop] = {}
         cams = dict(self.meta.get("cameras", {}))
+        # crop_jitter (training): each item's crop box scaled and shifted at random (core.crop.jittered_crop)
+        if crop_jitter and crop is None:
+            raise ValueError(f"crop_jitter {crop_jitter}: the jitter is a board crop's (crop given)")
+        self.region, self.crop_jitter, self.image_cameras = crop, crop_jitter, cams
         if crop is not None:
             self.crops = {bg: board_crop(c, self.image_size, crop, self.input_size) for bg, c in cams.items()}
             cams = {bg: self.crops[bg].camera(c) for bg, c in cams.items()}
@@ -393,6 +398,13 @@ class ShardDataset(IterableDataset):
             raise InputError(g["_path"], f"sample {sid!r}", f"no camera for background {bg!r} to crop its image by")
         if crop is None:
             crop = Crop(0.0, 0.0, W / self.image_size[0], H / self.image_size[1], (W, H))  # the whole image, resized
+        present = [b for b, p in zip(g["boxes"][i], g["present"][i]) if p]
+        cam = self.cameras.get(bg)
+        if self.crop_jitter and self.region is not None:
+            rng = rng_for(self.seed, "crop_jitter", self.split, self.epoch, sid)
+            full = self.image_cameras[bg]
+            crop = jittered_crop(crop, full, self.region, present + [g["target_box"][i]], self.crop_jitter, rng)
+            cam = camera_vector(crop.camera(full))
         try:
             data = memoryview(g["image"][i].as_buffer())
             if self.crops:
@@ -426,7 +438,6 @@ class ShardDataset(IterableDataset):
             n_blocks=len(g["block_ids"][i]),  # every block of the layout, visible or not
             background_id=g["background_id"][i],
         )
-        cam = self.cameras.get(g["background_id"][i])
         if cam is None:
             raise InputError(
                 g["_path"],

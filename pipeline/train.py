@@ -5,10 +5,9 @@
 
 One process uses CUDA if present, else the CPU. Reads SHARDS (train split), the IK table GRID (the cell head's
 outputs) and params.yaml (`seed`, `train`); after the last step a cell head's MLP is refitted on the training rows'
-true boxes (`train.refit`, model.training.refit); writes MODELS (model.pt: weights + config + vocabulary + class
-order, loadable by model.checkpoint.load; vocab.json; config.json), dvclive metrics and plots under LIVE, and the
-resume state STATE/state.pt (a persistent output, git-ignored and not cached: a rerun after an interruption
-continues from it; one for another configuration is replaced).
+true boxes (`train.refit`, model.training.refit); writes MODELS (model.pt: weights, config, vocabulary, classes,
+loadable by model.checkpoint.load; vocab.json; config.json), dvclive metrics and plots under LIVE, and the resume
+state STATE/state.pt (persistent, not cached: a rerun after an interruption continues from it).
 """
 
 from __future__ import annotations
@@ -64,6 +63,7 @@ def run(
         batch_size=settings.batch_size,
         rows=rows,
         crop=BoardRegion.of_train(section, board),
+        crop_jitter=settings.crop_jitter,
     )
     if rows is not None and dist.main:
         log.info(f"train.samples {settings.samples}: the first {len(rows)} of the {n_train} training samples")

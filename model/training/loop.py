@@ -7,7 +7,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,7 @@ def fingerprint(config: ModelConfig, settings: TrainParams, data_id: str, world:
     another `train.refit` refits the saved model without training it again)."""
     run = {
         k: v
-        for k, v in asdict(settings).items()
+        for k, v in settings.record().items()
         if k not in ("iterations", "checkpoint_every", "log_every", "workers", "worker_start", "refit")
     }
     text = json.dumps(
@@ -337,5 +337,5 @@ def write_models(
     tokenizer.save(models_dir / "vocab.json")
     write_json(
         models_dir / "config.json",
-        {"model": config.to_dict(), "train": asdict(settings), "step": step, "world_size": d.world},
+        {"model": config.to_dict(), "train": settings.record(), "step": step, "world_size": d.world},
     )

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
+from core.crop import CropJitter
 from model.training.refit import RefitParams
 
 
@@ -35,6 +36,15 @@ class TrainParams:
     samples: int  # train on the first N rows of the train split only (0 = all)
     refit: RefitParams  # the cell head's last phase (model.training.refit)
     precision: str  # auto | fp32 | bf16 (model.training.precision); the loop stores the resolved one
+    crop_jitter: CropJitter  # the training crops' random scale and shift (core.crop.jittered_crop)
+
+    def record(self) -> dict[str, Any]:
+        """The settings as config.json and the resume fingerprint hold them: keys added after a
+        recorded run only where set (so that an unchanged recipe writes the same bytes)."""
+        out = asdict(self)
+        if not self.crop_jitter:
+            del out["crop_jitter"]
+        return out
 
     @classmethod
     def from_params(cls, train: Mapping[str, Any]) -> TrainParams:
@@ -68,4 +78,5 @@ class TrainParams:
                 support=bool(train["refit"]["support"]),
             ),
             precision=str(train["precision"]),
+            crop_jitter=CropJitter(float(train["crop_jitter"]["scale"]), float(train["crop_jitter"]["shift"])),
         )

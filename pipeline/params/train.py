@@ -40,6 +40,9 @@ class TrainSection(Section):
 
     def check(self, value: Any, key: str) -> dict[str, Any]:
         checked = super().check(value, key)
+        jitter = checked["crop_jitter"]
+        if (jitter["scale"] or jitter["shift"]) and checked["frame"] != "board":
+            raise ParamsError(f"{key}.crop_jitter", f"{jitter}: the jitter is the board crop's: frame board")
         try:  # the data give the model its vocabulary, image size and board: stand-ins here, checked when they come
             config_from_params(checked, vocab_size=2, image_size=(990, 540), board=asdict(BoardConfig()))
         except ConfigError as e:
@@ -55,6 +58,7 @@ SECTION: dict[str, Spec] = {
             **rules_of(MODEL, "norm", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
             "frame": Choice(FRAMES),
             **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
+            "crop_jitter": Section({"scale": Float(lo=0, hi=0.5), "shift": Float(lo=0, hi=0.25)}),
             "iterations": Int(lo=1),
             "batch_size": Int(lo=1),
             "precision": Choice(PRECISIONS),

@@ -8,7 +8,7 @@ import pytest
 from core.board import Board
 from core.camera import board_to_camera as board_to_cv
 from core.camera import project, scale_intrinsics
-from core.crop import FILL, BoardRegion, Crop, board_crop
+from core.crop import FILL, BoardRegion, Crop, CropJitter, board_crop, jittered_crop
 
 BOARD = {"squares": 8, "square_size": 0.03, "levels": 8, "block_size": 0.026}
 SIZE = (990, 540)
@@ -128,3 +128,34 @@ def test_the_train_section_gives_the_region_it_frames() -> None:
     train = {"frame": "board", "crop_margin": 0.015, "crop_outline": True}
     assert BoardRegion.of_train(train, BOARD) == BoardRegion(0.24, 8 * 0.026, 0.015, outline=True)
     assert BoardRegion.of_train({**train, "frame": "image"}, BOARD) is None
+
+
+@pytest.mark.parametrize("k", range(7))
+def test_a_jittered_crop_keeps_every_block_and_its_intrinsics_project_as_the_crop_maps(k: int) -> None:
+    """The training crops' jitter (train.crop_jitter): scale within 1 +- amount (or what the kept
+    boxes need), every kept box inside, the same output size, the crop's intrinsics still exact;
+    the same draw for the same generator state, another for another."""
+    cam = cameras()[k]
+    region = BoardRegion.from_board(BOARD, 0.015)
+    base = board_crop(cam, SIZE, region, OUT)
+    corners = project(cam["K"], T_of(cam), stack_points()).reshape(-1, 8, 2)[::9]  # one full stack in every ninth cell
+    keep = np.concatenate([corners.min(1), corners.max(1)], 1)
+    centres = np.array([[(x + 0.5) * 0.03, (y + 0.5) * 0.03, 0.013] for x, y in [(0, 0), (7, 7), (3, 5)]])
+    scales, origins = [], []
+    for seed in range(40):
+        crop = jittered_crop(base, cam, region, keep, CropJitter(0.15, 0.075), np.random.default_rng(seed))
+        inside = crop.boxes_to_crop(keep)
+        assert crop.size == base.size and (inside[:, :2] >= 0).all()
+        assert (inside[:, 2] <= OUT[0]).all() and (inside[:, 3] <= OUT[1]).all()
+        needed = OUT[0] / (np.ptp(keep[:, [0, 2]]) + 3)  # the scale at which the kept boxes just fit
+        assert 1 / 1.15 - 0.01 <= base.sx / crop.sx and crop.sx >= min(base.sx / 1.15, needed) - 0.01
+        in_image = project(cam["K"], T_of(cam), centres)
+        in_crop = project(crop.intrinsics(cam["K"]), T_of(cam), centres)
+        assert np.abs(crop.points_to_crop(in_image) - in_crop).max() < 1e-6
+        scales.append(base.sx / crop.sx)
+        origins.append((crop.x0, crop.y0))
+    assert np.ptp(scales) > 0.05 and len(set(origins)) > 20  # the draws differ
+    again = jittered_crop(base, cam, region, keep, CropJitter(0.15, 0.075), np.random.default_rng(3))
+    assert again == jittered_crop(base, cam, region, keep, CropJitter(0.15, 0.075), np.random.default_rng(3))
+    tight = jittered_crop(base, cam, region, keep, CropJitter(0.0, 0.0), np.random.default_rng(3))
+    assert abs(tight.sx - base.sx) < 0.01 * base.sx  # no jitter: the board crop's box, up to rounding

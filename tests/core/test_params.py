@@ -86,6 +86,7 @@ def test_params_yaml_passes_unchanged():
         ("train.visuomotor.camera", False, "train.visuomotor.reach: 'cell': the cell head needs the camera"),
         ("train.language.heads", 3, "train.language.d_model: 128: must be divisible by heads=3"),
         ("train.anchors.sizes", [10, 20, 40, 80], "train.anchors.sizes: (10.0, 20.0, 40.0, 80.0): expected 3 sizes"),
+        ("train.crop_jitter.scale", 0.7, "train.crop_jitter.scale: 0.7 (a number): expected a number >= 0 and <= 0.5"),
     ],
 )
 def test_bad_values_name_the_key_the_value_and_what_was_expected(tmp_path, key, value, message):
@@ -249,3 +250,15 @@ def test_floats_are_read_as_dvc_writes_them(tmp_path):
     (tmp_path / "params.yaml").write_text(text)
     opt = load_params(train_schema.SECTION, path=tmp_path / "params.yaml")["train"]["optimizer"]
     assert opt["lr"] == 1e-05 and opt["eps"] == 1e-9
+
+
+def test_crop_jitter_needs_the_board_crop(tmp_path):
+    doc = with_value("train.crop_jitter.shift", 0.1)
+    doc["train"]["frame"] = "image"
+    doc["train"]["crop_outline"] = False
+    with pytest.raises(
+        ParamsError, match=r"train.crop_jitter: .*'shift': 0.1.*: the jitter is the board crop's: frame board"
+    ):
+        load_all_params(write(tmp_path, doc))
+    doc["train"]["crop_jitter"]["shift"] = 0.0
+    assert load_all_params(write(tmp_path, doc))["train"]["crop_jitter"] == {"scale": 0.0, "shift": 0.0}

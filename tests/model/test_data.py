@@ -247,3 +247,37 @@ def test_shards_of_another_format_are_refused_by_name(shard_dir: Path, monkeypat
         InputError, match=rf"{first.name}: schema metadata: shards of format_version 3.*dvc repro shards"
     ):
         ShardDataset(shard_dir, "train")
+
+
+def test_jittered_training_crops_move_the_camera_with_the_crop(shard_dir: Path) -> None:
+    """train.crop_jitter: each item's crop box drawn from (seed, epoch, sample): its boxes and its
+    camera are those of its own crop (the same map as without jitter, another box); every block
+    stays inside; another epoch draws another crop, the same epoch the same; 0 is the plain crop."""
+    from core.crop import BoardRegion, Crop, CropJitter
+    from model.data import camera_vector
+    from tests.fixtures.project import PARAMS
+
+    region = BoardRegion.from_board(PARAMS["backgrounds"]["board"], 0.015)
+    plain = list(ShardDataset(shard_dir, "train", input_size=(248, 136), crop=region))
+    none = list(ShardDataset(shard_dir, "train", input_size=(248, 136), crop=region, crop_jitter=CropJitter(0.0, 0.0)))
+    assert all(
+        torch.equal(a["image"], b["image"]) and torch.equal(a["camera"], b["camera"]) for a, b in zip(plain, none)
+    )
+    ds = ShardDataset(shard_dir, "train", input_size=(248, 136), crop=region, crop_jitter=CropJitter(0.2, 0.1))
+    first, again = list(ds), list(ds)
+    ds.set_epoch(1)
+    other = list(ds)
+    assert all(torch.equal(a["crop"], b["crop"]) and torch.equal(a["image"], b["image"]) for a, b in zip(first, again))
+    assert sum(not torch.equal(a["crop"], b["crop"]) for a, b in zip(first, other)) >= len(first) - 1
+    assert sum(not torch.equal(a["crop"], b["crop"]) for a, b in zip(first, plain)) >= len(first) - 1
+    for it, p in zip(first, plain):
+        x0, y0, sx, sy = (float(v) for v in it["crop"])
+        crop = Crop(x0, y0, sx, sy, (248, 136))
+        full = ds.image_cameras[it["background_id"]]
+        assert torch.allclose(it["camera"], torch.from_numpy(camera_vector(crop.camera(full))))
+        x0p, y0p, sxp, syp = (float(v) for v in p["crop"])
+        back = Crop(x0p, y0p, sxp, syp, (248, 136)).boxes_from_crop(p["boxes"].numpy())  # the blocks in the image
+        assert np.abs(crop.boxes_to_crop(back) - it["boxes"].numpy()).max() < 1e-3
+        assert (it["boxes"][:, :2] >= 0).all() and (it["boxes"][:, 2] <= 248).all() and (it["boxes"][:, 3] <= 136).all()
+    with pytest.raises(ValueError, match="crop_jitter"):
+        ShardDataset(shard_dir, "train", input_size=(248, 136), crop_jitter=CropJitter(0.1, 0.0))

@@ -482,3 +482,16 @@ def _worker(args_path: str) -> None:
 
 if __name__ == "__main__":
     _worker(sys.argv[1])
+
+
+def test_the_settings_record_holds_crop_jitter_only_where_set() -> None:
+    """config.json and the resume fingerprint: a key added after the recorded runs only where set,
+    so that an unchanged recipe writes the bytes it wrote before."""
+    from model.training.params import TrainParams
+    from pipeline.params.all_sections import load_all_params
+
+    train = load_all_params()["train"]
+    off = TrainParams.from_params({**train, "crop_jitter": {"scale": 0.0, "shift": 0.0}})
+    on = TrainParams.from_params({**train, "crop_jitter": {"scale": 0.15, "shift": 0.0}})
+    assert "crop_jitter" not in off.record() and on.record()["crop_jitter"] == {"scale": 0.15, "shift": 0.0}
+    assert {k: v for k, v in on.record().items() if k != "crop_jitter"} == off.record()

@@ -64,6 +64,8 @@ PAPER_PROFILE: dict[str, str] = {
     "train.head_depth": "4",
     "train.frame": "image",
     "train.crop_outline": "false",  # the outline is the board crop's
+    "train.crop_jitter.scale": "0",  # so is the jitter
+    "train.crop_jitter.shift": "0",
     "train.visuomotor.fusion": "paper",
     "train.visuomotor.reach": "regress",
     "train.visuomotor.level_features": "false",  # per-level logits belong to the cell head

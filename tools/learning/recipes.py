@@ -274,6 +274,18 @@ RECIPES["crop-outline"] = (
     {"train.crop_outline": True},
 )
 
+# Issue 19, fourteenth session (params.yaml keeps it off): the training crops' jitter
+RECIPES["crop-jitter"] = (
+    "params.yaml's recipe (cpu-profile-v7) with train.crop_jitter scale 0.15, shift 0.075: each training crop's "
+    "box scaled by up to 1.15 either way and shifted by up to 7.5 % of its size, the camera input with it "
+    "(run through dvc repro)",
+    {"train.crop_jitter": {"scale": 0.15, "shift": 0.075}},
+)
+RECIPES["crop-jitter-scale"] = (
+    "crop-jitter without the shift: the crop's scale alone moves, the region stays centred",
+    {"train.crop_jitter": {"scale": 0.15, "shift": 0.0}},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
