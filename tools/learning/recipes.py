@@ -285,6 +285,11 @@ RECIPES["crop-jitter-scale"] = (
     "crop-jitter without the shift: the crop's scale alone moves, the region stays centred",
     {"train.crop_jitter": {"scale": 0.15, "shift": 0.0}},
 )
+RECIPES["crop-jitter-shift"] = (
+    "crop-jitter without the scale: the crop's box moves by up to 7.5 % of its size, its scale stays "
+    "(the two jittered runs lost mAP; is crop-jitter's wrong-object gain the shift's?)",
+    {"train.crop_jitter": {"scale": 0.0, "shift": 0.075}},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
