@@ -398,12 +398,12 @@ class ShardDataset(IterableDataset):
             raise InputError(g["_path"], f"sample {sid!r}", f"no camera for background {bg!r} to crop its image by")
         if crop is None:
             crop = Crop(0.0, 0.0, W / self.image_size[0], H / self.image_size[1], (W, H))  # the whole image, resized
-        present = [b for b, p in zip(g["boxes"][i], g["present"][i]) if p]
         cam = self.cameras.get(bg)
-        if self.crop_jitter and self.region is not None:
+        if self.crop_jitter and self.region is not None:  # (region: set whenever crop_jitter is, see __init__)
             rng = rng_for(self.seed, "crop_jitter", self.split, self.epoch, sid)
             full = self.image_cameras[bg]
-            crop = jittered_crop(crop, full, self.region, present + [g["target_box"][i]], self.crop_jitter, rng)
+            keep = [b for b, p in zip(g["boxes"][i], g["present"][i]) if p] + [g["target_box"][i]]
+            crop = jittered_crop(crop, full, self.region, keep, self.crop_jitter, rng)
             cam = camera_vector(crop.camera(full))
         try:
             data = memoryview(g["image"][i].as_buffer())
