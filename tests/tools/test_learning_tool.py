@@ -61,3 +61,26 @@ def test_every_recipe_gets_its_own_curve_style() -> None:
     assert all(a[0] != b[0] for a, b in zip(many, many[1:]))
     with pytest.raises(ValueError, match="241 recipes"):
         recipe_styles(241)
+
+
+def test_the_full_budget_curves_hold_the_longest_runs_alone(tmp_path: Path) -> None:
+    for name, step in (("long-a", 100), ("long-b", 100), ("short", 50)):
+        run = tmp_path / name
+        (run / "curves" / "train" / "loss").mkdir(parents=True)
+        rows = "\n".join(f"{s}\t{1.0 / (s + 1)}" for s in range(0, step + 1, 10))
+        (run / "curves" / "train" / "loss" / "vis.tsv").write_text("step\tvis\n" + rows + "\n")
+        val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
+        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
+        summary = dict(recipe=name, what="w", step=step, train={"batch_size": 2}, train_seconds=float(step))
+        (run / "summary.json").write_text(json.dumps({**summary, "figures": figures}))
+    from tools.learning.report import full_budget_runs
+
+    runs = [json.loads((tmp_path / n / "summary.json").read_text()) for n in ("short", "long-a", "long-b")]
+    assert [r["recipe"] for r in full_budget_runs(runs)] == ["long-a", "long-b"]
+    text = learning.write_report(tmp_path).read_text()
+    assert (tmp_path / "curves.png").exists() and (tmp_path / "curves_full_budget.png").exists()
+    assert "full budget (100 iterations)" in text
+    (tmp_path / "curves_full_budget.png").unlink()
+    (tmp_path / "short" / "summary.json").unlink()  # every run at one budget: the one figure says it all
+    text = learning.write_report(tmp_path).read_text()
+    assert not (tmp_path / "curves_full_budget.png").exists() and "full budget" not in text

@@ -290,6 +290,15 @@ RECIPES["crop-jitter-shift"] = (
     "(the two jittered runs lost mAP; is crop-jitter's wrong-object gain the shift's?)",
     {"train.crop_jitter": {"scale": 0.0, "shift": 0.075}},
 )
+RECIPES["crop-jitter-shift-seed1"] = (
+    "crop-jitter-shift with train.seed 1: its second seed (wrong object 0.220 against v7's 0.265 / 0.275)",
+    {"train.crop_jitter": {"scale": 0.0, "shift": 0.075}, "train.seed": 1},
+)
+RECIPES["v7-fp32"] = (
+    "params.yaml's recipe (cpu-profile-v7) with train.precision fp32: the precision control of the runs on "
+    "an AVX2-only CPU (v7's two seeds trained in bf16, crop-jitter-scale and crop-jitter-shift in fp32)",
+    {"train.precision": "fp32"},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:

@@ -24,7 +24,8 @@ def _f(v: Any, fmt: str = ".4f") -> str:
 
 
 def write_report(out_dir: Path = OUT) -> Path:
-    """reports/learning.md and reports/learning/curves.png from every recorded run."""
+    """reports/learning.md, reports/learning/curves.png and, where some runs were shorter,
+    curves_full_budget.png (the full-budget runs alone) from every recorded run."""
     runs = []
     for p in sorted(out_dir.glob("*/summary.json")):
         runs.append(json.loads(p.read_text()))
@@ -128,6 +129,16 @@ def write_report(out_dir: Path = OUT) -> Path:
     fig = plot_curves(runs, out_dir / "curves.png")
     if fig is not None:
         lines += ["## Learning curves", "", f"![training losses](learning/{fig.name})", ""]
+    full = full_budget_runs(runs)
+    fig = plot_curves(full, out_dir / "curves_full_budget.png", smooth=10) if len(full) < len(runs) else None
+    if fig is not None:
+        lines += [
+            f"The runs at the full budget ({full[0]['step']} iterations) alone, each curve a running mean over "
+            "10 logged points:",
+            "",
+            f"![training losses at the full budget](learning/{fig.name})",
+            "",
+        ]
     path = out_dir.parent / "learning.md"
     write_text(path, "\n".join(lines) + "\n")
     return path
@@ -161,23 +172,33 @@ def _kinds(figures: dict[str, Any]) -> str:
     return "–" if not k else " / ".join(f"{k[name]:.3f}" for name in WRONG_OBJECT_KINDS)
 
 
-def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
-    """Training losses (dvclive means) of every run: one panel per loss."""
+def full_budget_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The runs trained for the most iterations of any (the full-budget rows that compare)."""
+    most = max(int(r["step"]) for r in runs)
+    return [r for r in runs if int(r["step"]) == most]
+
+
+def plot_curves(runs: list[dict[str, Any]], path: Path, smooth: int = 1) -> Path | None:
+    """Training losses (dvclive means) of every run: one panel per loss, one style per recipe in
+    every panel; `smooth` > 1 draws each curve's running mean over that many logged points."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     keys = ("vis", "cell", "ground", "cls", "reg")
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6))
+    columns = min(5, max(1, len(runs)))
+    legend_inches = 0.2 + 0.15 * -(-len(runs) // columns)  # its rows below the panels, clear of their labels
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6 + legend_inches))
     drawn = False
     handles: dict[str, Any] = {}
     for r, (colour, dashes, marker) in zip(runs, recipe_styles(len(runs))):  # one style per recipe, every panel
         for ax, k in zip(axes, keys):
-            tsv = OUT / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
+            tsv = path.parent / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
             if tsv.exists():
                 df = pd.read_csv(tsv, sep="\t")
-                (line,) = ax.plot(df["step"], df.iloc[:, -1], label=r["recipe"], lw=1.2, color=colour, ls=dashes)
+                values = df.iloc[:, -1].rolling(smooth, min_periods=1).mean()
+                (line,) = ax.plot(df["step"], values, label=r["recipe"], lw=1.2, color=colour, ls=dashes)
                 if marker:
                     line.set_marker(marker)
                     line.set_markevery(0.1)
@@ -189,8 +210,8 @@ def plot_curves(runs: list[dict[str, Any]], path: Path) -> Path | None:
         ax.set_xlabel("iteration")
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
-    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(5, max(1, len(handles))), fontsize=7)
-    fig.tight_layout(rect=(0, 0.06 + 0.03 * (len(handles) // 5), 1, 1))
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=columns, fontsize=7)
+    fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
     if not drawn:
         plt.close(fig)
         return None
