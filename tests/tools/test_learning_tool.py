@@ -33,13 +33,15 @@ def test_cpu_v1_is_the_profile_before_issue_19() -> None:
 
 
 def test_the_report_gives_images_seen_and_images_per_second(tmp_path: Path) -> None:
-    for name, step, batch, secs in (("a", 100, 8, 80.0), ("b", 50, 2, 100.0)):
+    for name, step, batch, secs, wall_from in (("a", 100, 8, 80.0, 0), ("b", 50, 2, 100.0, 0), ("c", 100, 8, 40.0, 50)):
         run = tmp_path / name
         run.mkdir()
         val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
         kinds = {"same_stack": 0.25, "same_class": 0.125, "other_class": 0.125} if name == "a" else None
         figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5, "wrong_object_kinds": kinds}}
         summary = dict(recipe=name, what="w", step=step, train={"batch_size": batch}, train_seconds=secs)
+        if wall_from:  # resumed from its own state: the wall time covers steps 50-100 only
+            summary["wall_from_step"] = wall_from
         (run / "summary.json").write_text(json.dumps({**summary, "figures": figures, "cpu": "X (AVX2, 2 cores)"}))
     text = learning.write_report(tmp_path).read_text()
     row_a = next(line for line in text.splitlines() if line.startswith("| a |"))
@@ -48,6 +50,8 @@ def test_the_report_gives_images_seen_and_images_per_second(tmp_path: Path) -> N
     row_b = next(line for line in text.splitlines() if line.startswith("| b |"))
     assert "| 100 | 1.00 |" in row_b
     assert "| 0.500 | – |" in row_b  # recorded before wrong_object_kinds existed
+    row_c = next(line for line in text.splitlines() if line.startswith("| c |"))
+    assert "| 800 | 10.00 | 0.7 min |" in row_c  # 400 images in 40 s, not 800
 
 
 def test_every_recipe_gets_its_own_curve_style() -> None:
@@ -84,3 +88,31 @@ def test_the_full_budget_curves_hold_the_longest_runs_alone(tmp_path: Path) -> N
     (tmp_path / "short" / "summary.json").unlink()  # every run at one budget: the one figure says it all
     text = learning.write_report(tmp_path).read_text()
     assert not (tmp_path / "curves_full_budget.png").exists() and "full budget" not in text
+
+
+def test_a_recipe_keeps_its_curve_style_in_both_figures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import matplotlib.figure
+
+    for name, step, secs in (("short", 50, 1.0), ("long-a", 100, 2.0), ("long-b", 100, 3.0)):
+        run = tmp_path / name
+        (run / "curves" / "train" / "loss").mkdir(parents=True)
+        rows = "\n".join(f"{s}\t{1.0 / (s + 1)}" for s in range(0, step + 1, 10))
+        (run / "curves" / "train" / "loss" / "vis.tsv").write_text("step\tvis\n" + rows + "\n")
+        val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
+        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
+        summary = dict(recipe=name, what="w", step=step, train={"batch_size": 2}, train_seconds=secs)
+        (run / "summary.json").write_text(json.dumps({**summary, "figures": figures}))
+    drawn: dict[str, dict[str, tuple[str, str]]] = {}
+    save = matplotlib.figure.Figure.savefig
+
+    def record_styles(fig: matplotlib.figure.Figure, path: Path, **kw: object) -> None:
+        lines = [ln for ax in fig.axes for ln in ax.get_lines()]
+        drawn[Path(path).name] = {str(ln.get_label()): (str(ln.get_color()), str(ln.get_linestyle())) for ln in lines}
+        save(fig, path, **kw)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record_styles)
+    learning.write_report(tmp_path)
+    every, full = drawn["curves.png"], drawn["curves_full_budget.png"]
+    assert set(full) == {"long-a", "long-b"} and set(every) == {"short", "long-a", "long-b"}
+    assert all(full[name] == every[name] for name in full)
+    assert len(set(every.values())) == 3

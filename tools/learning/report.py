@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import pandas as pd
@@ -56,7 +57,8 @@ def write_report(out_dir: Path = OUT) -> Path:
         v, t = r["figures"]["val"], r["figures"].get("train", {})
         wall = r.get("train_seconds")
         seen = int(r["step"]) * int(r["train"]["batch_size"])
-        rate = "–" if not wall else f"{seen / wall:.2f}"
+        timed = (int(r["step"]) - int(r.get("wall_from_step") or 0)) * int(r["train"]["batch_size"])
+        rate = "–" if not wall else f"{timed / wall:.2f}"  # the images the wall time covers
         lines.append(
             f"| {r['recipe']} | {r['what']} | {r['step']} | {seen} | {rate} | "
             f"{'–' if wall is None else f'{wall / 60:.1f} min'} | {r.get('cpu', '–')} | "
@@ -126,11 +128,12 @@ def write_report(out_dir: Path = OUT) -> Path:
     findings = out_dir / "findings.md"
     if findings.exists():  # the team's reading of the rows above, written by hand
         lines += ["## What the rows say", "", findings.read_text().strip(), ""]
-    fig = plot_curves(runs, out_dir / "curves.png")
+    styles = dict(zip((r["recipe"] for r in runs), recipe_styles(len(runs))))  # one per recipe, both figures
+    fig = plot_curves(runs, out_dir / "curves.png", styles)
     if fig is not None:
         lines += ["## Learning curves", "", f"![training losses](learning/{fig.name})", ""]
     full = full_budget_runs(runs)
-    fig = plot_curves(full, out_dir / "curves_full_budget.png", smooth=10) if len(full) < len(runs) else None
+    fig = plot_curves(full, out_dir / "curves_full_budget.png", styles, smooth=10) if len(full) < len(runs) else None
     if fig is not None:
         lines += [
             f"The runs at the full budget ({full[0]['step']} iterations) alone, each curve a running mean over "
@@ -144,11 +147,12 @@ def write_report(out_dir: Path = OUT) -> Path:
     return path
 
 
+Style = tuple[str, str, str]  # colour, line style, marker
 LINE_STYLES = ("-", "--", ":", "-.")
 MARKERS = ("", "o", "s", "^", "x", "d")
 
 
-def recipe_styles(n: int) -> list[tuple[str, str, str]]:
+def recipe_styles(n: int) -> list[Style]:
     """n distinct (colour, line style, marker) triples: tab10's ten well-separated hues, then the
     same hues dashed, dotted, dash-dotted, then with markers (tab20's light and dark shade of one
     hue read as one recipe)."""
@@ -178,9 +182,12 @@ def full_budget_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [r for r in runs if int(r["step"]) == most]
 
 
-def plot_curves(runs: list[dict[str, Any]], path: Path, smooth: int = 1) -> Path | None:
-    """Training losses (dvclive means) of every run: one panel per loss, one style per recipe in
-    every panel; `smooth` > 1 draws each curve's running mean over that many logged points."""
+def plot_curves(
+    runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Style], smooth: int = 1
+) -> Path | None:
+    """Training losses (dvclive means) of every run: one panel per loss, each recipe drawn in its
+    `styles` entry in every panel (and every figure given the same map); `smooth` > 1 draws each
+    curve's running mean over that many logged points."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -192,7 +199,8 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, smooth: int = 1) -> Path
     fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.6 + legend_inches))
     drawn = False
     handles: dict[str, Any] = {}
-    for r, (colour, dashes, marker) in zip(runs, recipe_styles(len(runs))):  # one style per recipe, every panel
+    for r in runs:
+        colour, dashes, marker = styles[r["recipe"]]
         for ax, k in zip(axes, keys):
             tsv = path.parent / r["recipe"] / "curves" / "train" / "loss" / f"{k}.tsv"
             if tsv.exists():

@@ -52,8 +52,11 @@ def record(
     reports_dir: Path,
     train_seconds: float | None,
     eval_seconds: float | None,
+    wall_from_step: int = 0,
 ) -> Path:
-    """reports/learning/<name>/: summary.json, per_background.csv, the loss curves."""
+    """reports/learning/<name>/: summary.json, per_background.csv, the loss curves.
+    `wall_from_step`: the step `train_seconds` counts from (a run resumed from its own state
+    measured only its resumed part)."""
     out = OUT / name
     out.mkdir(parents=True, exist_ok=True)
     metrics = json.loads((reports_dir / "metrics.json").read_text())
@@ -73,6 +76,7 @@ def record(
         "train": config["train"],
         "model": config["model"],
         "train_seconds": train_seconds,
+        "wall_from_step": wall_from_step,
         "eval_seconds": eval_seconds,
         "figures": headline(metrics),
         "cpu": cpu_name(),
@@ -137,7 +141,11 @@ def run_recipe(name: str, base: Mapping[str, Any], resume_from: str | None = Non
         "%s: %d iterations (resumed from %d) in %.0f s, evaluated in %.0f s",
         *(name, out.step, out.resumed_from, train_s, eval_s),
     )
+    wall_from = 0
     if earlier is not None and out.resumed_from:
         train_s += float(earlier.get("train_seconds") or 0.0)
         what = f"{what} (resumed from {resume_from}'s state at step {out.resumed_from}: its train wall time included)"
-    return record(name, what, overrides, params, models, live, reports, train_s, eval_s)
+    elif out.resumed_from:  # its own interrupted run: no wall time of the first part was recorded
+        wall_from = out.resumed_from
+        what = f"{what} (resumed from its own state at step {out.resumed_from}: train wall and images/s of the rest)"
+    return record(name, what, overrides, params, models, live, reports, train_s, eval_s, wall_from)
