@@ -4,8 +4,8 @@ oracle's reference, the per-background tables and the training curves."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
