@@ -182,9 +182,7 @@ def full_budget_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [r for r in runs if int(r["step"]) == most]
 
 
-def plot_curves(
-    runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Style], smooth: int = 1
-) -> Path | None:
+def plot_curves(runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Style], smooth: int = 1) -> Path | None:
     """Training losses (dvclive means) of every run: one panel per loss, each recipe drawn in its
     `styles` entry in every panel (and every figure given the same map); `smooth` > 1 draws each
     curve's running mean over that many logged points."""
