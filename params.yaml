@@ -130,10 +130,10 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   frame: board           # board: each image's board crop (core.crop: the board + a full stack, from its calibration); image: the whole image (paper)
   crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
   crop_outline: false    # (frame board) the crop's pixels outside the region's projected outline (convex hull of the board + margin up to a full stack) grey: no block is there, and off-board distractors do not reach the detector
-  crop_jitter: {scale: 0.0, shift: 0.0}  # (frame board) each training crop's box scaled by up to 1 +- scale and shifted by up to shift of its size (core.crop.jittered_crop): new intrinsics for the camera input, every block kept inside; 0, 0 = off
+  crop_jitter: {scale: 0.0, shift: 0.075}  # (frame board) each training crop's box scaled by up to 1 +- scale and shifted by up to shift of its size (core.crop.jittered_crop): new intrinsics for the camera input, every block kept inside; 0, 0 = off
   input_size: [320, 192] # [width, height] the model sees: the crop's size (paper: the whole image at [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
-  iterations: 5400       # ~49 min on an AVX-512 EPYC in bf16, 43,200 images = 1.44 epochs (paper: 32000)
+  iterations: 5400       # ~49 min on an AVX-512 EPYC in bf16, ~80 min on an AVX2-only one in fp32; 43,200 images = 1.44 epochs (paper: 32000)
   batch_size: 8          # per process (paper: 1)
   precision: auto       # training steps' convolutions (backbone, FPN, detection heads): bf16 autocast or fp32; auto = bf16 where the CPU has AVX512_BF16/AMX or the GPU bf16, else fp32 (emulated bf16 is ~11 x slower); evaluation runs fp32
   samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)

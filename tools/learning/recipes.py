@@ -300,6 +300,11 @@ RECIPES["v7-fp32"] = (
     {"train.precision": "fp32"},
 )
 
+# Every recipe recorded before params.yaml took crop-jitter-shift's shift (cpu-profile-v8, issue 19, seventeenth
+# session) trained with its crops centred
+BEFORE_CROP_SHIFT: dict[str, Any] = {"train.crop_jitter": {"scale": 0.0, "shift": 0.0}}
+RECIPES = {name: (what, {**BEFORE_CROP_SHIFT, **overrides}) for name, (what, overrides) in RECIPES.items()}
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
