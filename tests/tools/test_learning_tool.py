@@ -67,16 +67,21 @@ def test_every_recipe_gets_its_own_curve_style() -> None:
         recipe_styles(241)
 
 
+def write_curve_run(out: Path, name: str, step: int, train_seconds: float) -> None:
+    """A recorded run with one loss curve (vis) to `step` and minimal validation figures."""
+    run = out / name
+    (run / "curves" / "train" / "loss").mkdir(parents=True)
+    rows = "\n".join(f"{s}\t{1.0 / (s + 1)}" for s in range(0, step + 1, 10))
+    (run / "curves" / "train" / "loss" / "vis.tsv").write_text("step\tvis\n" + rows + "\n")
+    val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
+    figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
+    summary = dict(recipe=name, what="w", step=step, train={"batch_size": 2}, train_seconds=train_seconds)
+    (run / "summary.json").write_text(json.dumps({**summary, "figures": figures}))
+
+
 def test_the_full_budget_curves_hold_the_longest_runs_alone(tmp_path: Path) -> None:
     for name, step in (("long-a", 100), ("long-b", 100), ("short", 50)):
-        run = tmp_path / name
-        (run / "curves" / "train" / "loss").mkdir(parents=True)
-        rows = "\n".join(f"{s}\t{1.0 / (s + 1)}" for s in range(0, step + 1, 10))
-        (run / "curves" / "train" / "loss" / "vis.tsv").write_text("step\tvis\n" + rows + "\n")
-        val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
-        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
-        summary = dict(recipe=name, what="w", step=step, train={"batch_size": 2}, train_seconds=float(step))
-        (run / "summary.json").write_text(json.dumps({**summary, "figures": figures}))
+        write_curve_run(tmp_path, name, step, float(step))
     from tools.learning.report import full_budget_runs
 
     runs = [json.loads((tmp_path / n / "summary.json").read_text()) for n in ("short", "long-a", "long-b")]
@@ -94,14 +99,7 @@ def test_a_recipe_keeps_its_curve_style_in_both_figures(tmp_path: Path, monkeypa
     import matplotlib.figure
 
     for name, step, secs in (("short", 50, 1.0), ("long-a", 100, 2.0), ("long-b", 100, 3.0)):
-        run = tmp_path / name
-        (run / "curves" / "train" / "loss").mkdir(parents=True)
-        rows = "\n".join(f"{s}\t{1.0 / (s + 1)}" for s in range(0, step + 1, 10))
-        (run / "curves" / "train" / "loss" / "vis.tsv").write_text("step\tvis\n" + rows + "\n")
-        val = dict(samples=10, map50=0.1, mse=0.03, constant_mse=0.036, shuffled_sentence_mse=0.04)
-        figures = {"val": {**val, "reach_success_rate": 0.1, "wrong_object_rate": 0.5}}
-        summary = dict(recipe=name, what="w", step=step, train={"batch_size": 2}, train_seconds=secs)
-        (run / "summary.json").write_text(json.dumps({**summary, "figures": figures}))
+        write_curve_run(tmp_path, name, step, secs)
     drawn: dict[str, dict[str, tuple[str, str]]] = {}
     save = matplotlib.figure.Figure.savefig
 
