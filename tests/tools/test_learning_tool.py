@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from core.errors import InputError
 from core.params import check_params
 from model.config import config_from_params
 from pipeline.params import TOP
@@ -114,3 +115,23 @@ def test_a_recipe_keeps_its_curve_style_in_both_figures(tmp_path: Path, monkeypa
     assert set(full) == {"long-a", "long-b"} and set(every) == {"short", "long-a", "long-b"}
     assert all(full[name] == every[name] for name in full)
     assert len(set(every.values())) == 3
+
+
+def test_record_refuses_what_it_cannot_record(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.learning.__main__ import main
+
+    monkeypatch.chdir(tmp_path)  # nothing to record from here: the refusal comes before any read
+    for seconds in ("-1", "0", "nan"):
+        with pytest.raises(SystemExit) as exit_:
+            main(["record", "some-run", "--train-seconds", seconds])
+        assert exit_.value.code == 2
+        assert f"--train-seconds: {float(seconds)}: expected the train stage's seconds, > 0" in capsys.readouterr().err
+    assert main(["record", "some-run"]) == 1  # no workspace here: one line naming the file
+    assert "params.yaml: file: cannot read" in capsys.readouterr().err
+    from tools.learning.runs import record
+
+    with pytest.raises(InputError, match=r"metrics.json: record some-run: missing: the run to record is"):
+        record("some-run", "w", {}, PARAMS, tmp_path / "models", tmp_path / "live", tmp_path / "reports", None, None)
+    assert not any(tmp_path.iterdir())

@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument("--train-seconds", type=float, default=None)
     sub.add_parser("report")
     a = ap.parse_args(argv)
+    if a.cmd == "record" and a.train_seconds is not None and not a.train_seconds > 0:
+        ap.error(f"--train-seconds: {a.train_seconds}: expected the train stage's seconds, > 0")
     log = get_logger(TOOL)
     try:
         if a.cmd == "list":

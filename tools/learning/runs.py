@@ -57,6 +57,9 @@ def record(
     """reports/learning/<name>/: summary.json, per_background.csv, the loss curves.
     `wall_from_step`: the step `train_seconds` counts from (a run resumed from its own state
     measured only its resumed part)."""
+    for needed in (reports_dir / "metrics.json", models_dir / "config.json"):
+        if not needed.is_file():
+            raise InputError(needed, f"record {name}", "missing: the run to record is the workspace's `dvc repro`")
     out = OUT / name
     out.mkdir(parents=True, exist_ok=True)
     metrics = json.loads((reports_dir / "metrics.json").read_text())
