@@ -33,6 +33,17 @@ def test_cpu_v1_is_the_profile_before_issue_19() -> None:
     assert p["visuomotor"]["reach"] == "regress"
 
 
+def test_recipes_recorded_before_v8_keep_centred_crops_and_v8s_seeds_the_shift() -> None:
+    def jitter(name: str) -> dict:
+        return learning.apply_overrides(PARAMS, learning.RECIPES[name][1])["train"]["crop_jitter"]
+
+    assert PARAMS["train"]["crop_jitter"]["shift"] > 0  # params.yaml is cpu-profile-v8
+    assert jitter("v7-fp32") == {"scale": 0.0, "shift": 0.0}  # v7's recipe: centred crops
+    assert jitter("crop-jitter-shift-seed1") == PARAMS["train"]["crop_jitter"]
+    assert jitter("v8-seed2") == PARAMS["train"]["crop_jitter"]
+    assert learning.apply_overrides(PARAMS, learning.RECIPES["v8-seed2"][1])["train"]["seed"] == 2
+
+
 def test_the_report_gives_images_seen_and_images_per_second(tmp_path: Path) -> None:
     for name, step, batch, secs, wall_from in (("a", 100, 8, 80.0, 0), ("b", 50, 2, 100.0, 0), ("c", 100, 8, 40.0, 50)):
         run = tmp_path / name

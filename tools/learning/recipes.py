@@ -305,6 +305,13 @@ RECIPES["v7-fp32"] = (
 BEFORE_CROP_SHIFT: dict[str, Any] = {"train.crop_jitter": {"scale": 0.0, "shift": 0.0}}
 RECIPES = {name: (what, {**BEFORE_CROP_SHIFT, **overrides}) for name, (what, overrides) in RECIPES.items()}
 
+# Recipes of params.yaml as cpu-profile-v8 has it (the shift included)
+RECIPES["v8-seed2"] = (
+    "params.yaml's recipe (cpu-profile-v8) with train.seed 2: its third seed (wrong object 0.220 / 0.271 on "
+    "seeds 0 / 1, the target 0.25)",
+    {"train.seed": 2},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
