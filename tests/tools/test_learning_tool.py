@@ -38,7 +38,7 @@ def test_recipes_recorded_before_v8_keep_centred_crops_and_v8s_seeds_the_shift()
         return learning.apply_overrides(PARAMS, learning.RECIPES[name][1])["train"]["crop_jitter"]
 
     assert PARAMS["train"]["crop_jitter"]["shift"] > 0  # params.yaml is cpu-profile-v8
-    assert jitter("v7-fp32") == {"scale": 0.0, "shift": 0.0}  # v7's recipe: centred crops
+    assert jitter("v7-fp32") == jitter("v7-fp32-seed1") == {"scale": 0.0, "shift": 0.0}  # v7's: centred crops
     assert jitter("crop-jitter-shift-seed1") == PARAMS["train"]["crop_jitter"]
     assert jitter("v8-seed2") == PARAMS["train"]["crop_jitter"]
     assert learning.apply_overrides(PARAMS, learning.RECIPES["v8-seed2"][1])["train"]["seed"] == 2

@@ -299,6 +299,11 @@ RECIPES["v7-fp32"] = (
     "an AVX2-only CPU (v7's two seeds trained in bf16, crop-jitter-scale and crop-jitter-shift in fp32)",
     {"train.precision": "fp32"},
 )
+RECIPES["v7-fp32-seed1"] = (
+    "v7-fp32 with train.seed 1: the precision control's second seed (v7-fp32 0.31 x against v7's bf16 "
+    "seeds 0.37 / 0.37; is the difference float32's?)",
+    {"train.precision": "fp32", "train.seed": 1},
+)
 
 # Every recipe recorded before params.yaml took crop-jitter-shift's shift (cpu-profile-v8, issue 19, seventeenth
 # session) trained with its crops centred
