@@ -315,3 +315,34 @@ def test_the_sentence_prior_learns_what_a_sentence_says_of_the_level_on_top_of_f
     prior.fit(said, levels, base, epochs=20, seed=0)
     after = (base[:2] + prior.logits(said[:2])).argmax(1)
     assert before.tolist() == [0, 0] and after.tolist() == [1, 0]
+
+
+def test_the_step_profile_sums_each_operators_self_time_into_its_kind():
+    from bench.step_profile import OTHER, OpTime, kind_of, summarise
+
+    assert kind_of("aten::convolution_backward") == "convolution backward"
+    assert kind_of("aten::mkldnn_convolution") == "convolution forward"
+    assert kind_of("aten::max_pool2d_with_indices") == "pooling"
+    assert kind_of("aten::native_group_norm_backward") == "normalisation"
+    assert kind_of("aten::nonzero") == OTHER
+    ops = [
+        # 2 steps: conv2d's total time holds its children's self time (the mkldnn call)
+        OpTime("aten::conv2d", "[[8, 3, 192, 320]]", 10.0, 40_000.0, 2, 4_000_000_000),
+        OpTime("aten::mkldnn_convolution", "[[8, 3, 192, 320]]", 30_000.0, 30_000.0, 2, 0),
+        OpTime("aten::convolution_backward", "[[8, 64, 96, 160]]", 80_000.0, 80_000.0, 2, 0),
+        OpTime("aten::max_pool2d_with_indices", "[[8, 64, 96, 160]]", 9_990.0, 9_990.0, 2, 0),
+    ]
+    s = summarise(ops, steps=2, top=2)
+    assert s["ms_per_step"] == pytest.approx(60.0)
+    kinds = {k["kind"]: k for k in s["kinds"]}
+    assert kinds["convolution backward"]["ms_per_step"] == pytest.approx(40.0)
+    assert kinds["convolution forward"]["ms_per_step"] == pytest.approx(15.005)
+    assert sum(k["share"] for k in s["kinds"]) == pytest.approx(1.0)
+    assert s["kinds"][0]["kind"] == "convolution backward"  # the largest first
+    conv = s["conv_forward"]
+    assert conv["gflop_per_step"] == pytest.approx(2.0)
+    assert conv["gflop_per_s"] == pytest.approx(100.0)  # 4 GFLOP in 40 ms
+    assert conv["backward_over_forward"] == pytest.approx(2.0)
+    assert [o["name"] for o in s["top_ops"]] == ["aten::convolution_backward", "aten::mkldnn_convolution"]
+    with pytest.raises(ValueError, match="steps must be positive"):
+        summarise(ops, steps=0)
