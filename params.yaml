@@ -181,6 +181,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     sentence_levels: true   # (reach cell) per-level logits from the sentence too: what it says of the target's level ("on top of the brick", "on the table")
     sentence_levels_alone: false  # (sentence_levels) those logits also learn the target's level on their own (their cross-entropy beside the cells')
     decode: mode         # (grounded) at inference: mode = the top anchor's box and the top cell's IK joints; mean = the attention-weighted box and expected joints
+    on_board: true       # (grounded) at inference the attention picks among the anchors whose box centre's ray meets some block level's plane over the board's squares: a distractor beside the board is no candidate
     camera: true         # the image's calibrated camera as an input of the joints (a robot knows where its head looks)
     visual_nodes: 4      # (paper/pooled) per anchor, like box regression
     semantic_nodes: 4    # (paper/pooled) per token

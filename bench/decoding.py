@@ -30,16 +30,19 @@ ROOT = Path(__file__).resolve().parents[1]
 FIELDS = ("mse", "constant_mse", "shuffled_sentence_mse", "map50", "reach_success_rate", "wrong_object_rate")
 
 
-def decoded_copy(checkpoint: Path, decode: str, out_dir: Path) -> Path:
-    """A copy of the model file whose config decodes the grounded head by `decode` (same weights)."""
+def grounded_copy(checkpoint: Path, changes: dict[str, Any], out_dir: Path) -> Path:
+    """A copy of the model file of a grounded head whose config has `changes` (flat keys; the same
+    weights): an inference option of the head set otherwise."""
     from model.checkpoint import MODEL_FILE, read_record, save_record
 
     src = checkpoint / MODEL_FILE if checkpoint.is_dir() else checkpoint
     record = read_record(src)
     if record["config"].get("fusion") != "grounded":
-        raise SystemExit(f"{src}: fusion {record['config'].get('fusion')!r}: only the grounded head has decodings")
+        raise SystemExit(
+            f"{src}: fusion {record['config'].get('fusion')!r}: {', '.join(changes)}: options of the grounded head"
+        )
     out_dir.mkdir(parents=True)
-    save_record(out_dir / MODEL_FILE, {**record, "config": {**record["config"], "decode": decode}})
+    save_record(out_dir / MODEL_FILE, {**record, "config": {**record["config"], **changes}})
     return out_dir
 
 
@@ -72,10 +75,22 @@ def evaluate_checkpoint(models: Path, max_samples: int | None) -> dict[str, Any]
     }
 
 
-def evaluate_with(decode: str, checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
-    """evaluate_checkpoint of `checkpoint` decoded by `decode`."""
+def evaluate_with(changes: dict[str, Any], checkpoint: Path, max_samples: int | None) -> dict[str, Any]:
+    """evaluate_checkpoint of a copy of `checkpoint` with the grounded head's config `changes`."""
     with tempfile.TemporaryDirectory() as tmp:
-        return evaluate_checkpoint(decoded_copy(checkpoint, decode, Path(tmp) / "models"), max_samples)
+        return evaluate_checkpoint(grounded_copy(checkpoint, changes, Path(tmp) / "models"), max_samples)
+
+
+def compare(
+    bench: str, checkpoint: Path, variants: dict[str, dict[str, Any]], max_samples: int | None, json: Path | None
+) -> None:
+    """Evaluate `checkpoint` once per variant (name -> config changes), print the figures side by
+    side and write them as `bench`'s figures (reports/bench/<bench>.json or `json`)."""
+    results = {name: evaluate_with(changes, checkpoint, max_samples) for name, changes in variants.items()}
+    print(f"{checkpoint}: {next(iter(results.values()))['val']['samples']} validation samples")
+    print_figures(results, "variant")
+    path = write_figures(bench, {"checkpoint": str(checkpoint), "variants": results}, json)
+    print(f"wrote {path}")
 
 
 def print_figures(results: dict[str, dict[str, Any]], label: str) -> None:
@@ -99,11 +114,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--json", type=Path, help="where to write the figures (default reports/bench/decoding.json)")
     ap.add_argument("--max-samples", type=int, help="validation samples (default: params.yaml's evaluate.max_samples)")
     a = ap.parse_args(argv)
-    results = {d: evaluate_with(d, a.checkpoint, a.max_samples) for d in a.decodes}
-    print(f"{a.checkpoint}: {next(iter(results.values()))['val']['samples']} validation samples")
-    print_figures(results, "decode")
-    path = write_figures("decoding", {"checkpoint": str(a.checkpoint), "decodes": results}, a.json)
-    print(f"wrote {path}")
+    compare("decoding", a.checkpoint, {d: {"decode": d} for d in a.decodes}, a.max_samples, a.json)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@
     python -m bench.grounding_errors --max-samples 1500 --without-level-head --json /tmp/no-level.json
     python -m bench.grounding_errors --max-samples 1500 --without-sentence-levels --json /tmp/no-sentence.json
     python -m bench.grounding_errors --max-samples 1500 --outline --json /tmp/outline.json
+    python -m bench.grounding_errors --max-samples 1500 --without-on-board --json /tmp/every-anchor.json
 
 For each validation sample (the shards' seeded order, as evaluate takes them) the model runs with
 its sentence; the grounded head's attention logits and cell logits are read at its output. The
@@ -29,6 +30,9 @@ geometry alone: what the image's level evidence adds; `--without-sentence-levels
 sentence's per-level logits (sentence_levels): what the sentence's word on the level adds.
 `--outline` shows a model trained on whole crops its crops grey outside the board region's outline
 (train.crop_outline) at inference: how much of its grounding errors the off-board pixels cause.
+`--on-board` / `--without-on-board` attend at inference only to the anchors over the board
+(visuomotor.on_board) / to every anchor, whatever the model was trained with: what the distractors
+beside the board take of the reaches.
 """
 
 from __future__ import annotations
@@ -80,12 +84,15 @@ def attended_and_cells(
     level_head: bool = True,
     sentence_levels: bool = True,
     outline: bool = False,
-) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any]:
+    on_board: bool | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]], Any, bool]:
     """Per validation sample: background, attended box, target box, the other blocks' boxes,
-    argmax and true cell; with every background's camera in the model's frame and the board.
+    argmax and true cell; with every background's camera in the model's frame, the board and
+    whether the attention was over the board's anchors alone (on_board).
     `level_head` / `sentence_levels` False: the cells without the level head's / the sentence's
     per-level logits (ablations at inference); `outline` True: the crops grey outside the region's
-    outline whether or not the model was trained so."""
+    outline whether or not the model was trained so; `on_board` True / False: the attention over the
+    anchors over the board / over every anchor (None: as the model's config has it)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -109,6 +116,10 @@ def attended_and_cells(
         if model.visuomotor.sentence_level is None:
             raise SystemExit(f"{checkpoint}: --without-sentence-levels: this model has none (sentence_levels)")
         model.visuomotor.sentence_level = None
+    if on_board is not None:
+        if on_board and not model.visuomotor.camera:
+            raise SystemExit(f"{checkpoint}: --on-board: this model takes no camera to cast the anchors' rays")
+        model.visuomotor.on_board = on_board
     cfg = model.config
     region = cfg.board_region()
     if outline:
@@ -160,7 +171,7 @@ def attended_and_cells(
     (iw, ih), (w, h) = dataset.image_size, dataset.input_size
     whole = Crop(0.0, 0.0, w / iw, h / ih, (w, h))  # the whole image, resized (frame: image)
     cameras = {bg: dataset.crops.get(bg, whole).camera(c) for bg, c in dataset.meta["cameras"].items()}
-    return rows, cameras, cfg.board
+    return rows, cameras, cfg.board, bool(model.visuomotor.on_board)
 
 
 def level_cue(cameras: dict[str, dict[str, Any]], board: Any) -> dict[str, dict[str, float]]:
@@ -228,13 +239,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--without-sentence-levels", action="store_true", help="the cells without the sentence's level logits"
     )
     ap.add_argument("--outline", action="store_true", help="the crops grey outside the board region's outline")
+    board = ap.add_mutually_exclusive_group()
+    board.add_argument(
+        "--on-board", dest="on_board", action="store_const", const=True, help="attend to the anchors over the board"
+    )
+    board.add_argument(
+        "--without-on-board", dest="on_board", action="store_const", const=False, help="attend to every anchor"
+    )
     a = ap.parse_args(argv)
-    rows, cameras, board = attended_and_cells(
+    rows, cameras, board, attended_on_board = attended_and_cells(
         a.checkpoint,
         a.max_samples,
         level_head=not a.without_level_head,
         sentence_levels=not a.without_sentence_levels,
         outline=a.outline,
+        on_board=a.on_board,
     )
     per_bg: dict[str, list[str]] = defaultdict(list)
     every = []
@@ -249,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "level_head": not a.without_level_head,
         "sentence_levels": not a.without_sentence_levels,
         "outline_forced": a.outline,  # the model's own crop_outline holds in its config
+        "on_board": attended_on_board,  # the model's visuomotor.on_board, or as --on-board / --without-on-board set it
         "all": overall,
         "per_background": per_background,
     }
@@ -260,7 +280,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             "attended box - target box on the right-block samples (input px, x1 y1 x2 y2): "
             f"mean {error['mean']}, std {error['std']}, median |error| {error['median_abs']}"
         )
-    print(f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}")
+    print(
+        f"{a.checkpoint}: {len(rows)} validation samples; attended = the top anchor's box, IoU >= {MATCH_IOU}; "
+        + ("the anchors over the board alone (on_board)" if attended_on_board else "every anchor")
+    )
     print(f"{'':32} {'all':>6} " + " ".join(f"{bg:>6}" for bg in per_background))
     for c in CLASSES:
         cols = " ".join(f"{v[c]:6.3f}" for v in per_background.values())

@@ -134,6 +134,7 @@ class VisuomotorConfig(Part):
     camera: bool = rule(False, Bool())  # the image's camera (intrinsics, board pose) as an input of the joints
     class_prior: bool = rule(False, Bool())  # grounded, loss cls > 0: the attention reads the named class's scores
     decode: str = rule("mean", Choice(DECODES))  # grounded, at inference: mean (expected) or mode (top ones)
+    on_board: bool = rule(False, Bool())  # grounded, at inference: attend only where a block can stand, on the board
     level_features: bool = rule(False, Bool())  # reach cell: per-level logits from the attended image features
     block_levels: bool = rule(False, Bool())  # level_features: the level head also learns every matched block's level
     sentence_levels: bool = rule(False, Bool())  # reach cell: per-level logits from the sentence too
@@ -156,6 +157,8 @@ class VisuomotorConfig(Part):
             raise self.fail("sentence_levels_alone", "trains the sentence's per-level logits: sentence_levels true")
         if self.replay and self.feature_dim:
             raise self.fail("replay", "replay fits the MLP on stored boxes: it needs feature_dim 0")
+        if self.on_board and self.fusion == "grounded" and not self.camera:
+            raise self.fail("on_board", "casts the anchors' rays onto the board through the camera: camera true")
 
 
 @dataclass(frozen=True)
@@ -344,7 +347,9 @@ def _added_keys(*keys: str) -> dict[str, Any]:
 
 # Written to the flat dict only where set (not their default), so that a config which does not use
 # them keeps the checkpoint bytes and the resume fingerprint it had before they existed.
-ADDED_KEYS = _added_keys("crop_outline", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone")
+ADDED_KEYS = _added_keys(
+    "crop_outline", "on_board", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone"
+)
 
 
 def _convert(kind: Any, value: Any, key: str) -> Any:

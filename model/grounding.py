@@ -5,6 +5,8 @@ joints.
     score_a = tower(P_l, sentence)[a]                  FiLM-conditioned conv tower per FPN level
             + w log sum_c q(c | sentence) p_a(c)        (class_prior) q: the class the sentence names,
                                                         p_a: the detector's class scores at anchor a
+            (on_board, at inference: -inf at every anchor whose box centre's ray meets no block
+              level's plane over the board's squares: no block can stand there)
     alpha   = softmax over every anchor of every level
     box     = sum_a alpha_a * box_a                     boxes: decoded regression outputs or anchors
               (decode 'mode': the box of the top anchor)
@@ -151,6 +153,7 @@ class GroundedReachHead(nn.Module):
         norm_layer: Callable[[int], nn.Module] | None = None,
         num_classes: int = 0,
         decode: str = "mean",
+        on_board: bool = False,
         level_features: bool = False,
         block_levels: bool = False,
         sentence_levels: bool = False,
@@ -160,6 +163,9 @@ class GroundedReachHead(nn.Module):
         if decode not in DECODES:
             raise ValueError(f"decode {decode!r}: one of {DECODES}")
         self.decode = decode
+        if on_board and not camera:
+            raise ValueError("on_board casts the anchors' rays through the camera: it needs camera")
+        self.on_board = bool(on_board)
         if replay and feature_dim:
             raise ValueError("replay fits the MLP on stored boxes: it needs feature_dim 0")
         self.teacher_forcing = float(teacher_forcing)
@@ -252,11 +258,16 @@ class GroundedReachHead(nn.Module):
         return self.prior_weight * torch.log(torch.einsum("bnc,bc->bn", p, q) + 1e-4)
 
     def attend(
-        self, features: list[Tensor], s: Tensor, class_logits: Tensor | None = None
+        self,
+        features: list[Tensor],
+        s: Tensor,
+        class_logits: Tensor | None = None,
+        allowed: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
         """Grounding logits [B, N] over all anchors, the attended features [B, C] and the tower's
         hidden map of each level [B, C, H, W]; s: the sentence vector; class_logits [B, N, classes]:
-        the detector's, for the class prior."""
+        the detector's, for the class prior; allowed [B, N]: the anchors that may be attended (the
+        others get the lowest logit)."""
         logits, hidden = [], []
         for f, stride in zip(features, self.strides):
             lg, x = self.tower(f, s, self.input_size, stride)
@@ -267,6 +278,8 @@ class GroundedReachHead(nn.Module):
             if class_logits is None:
                 raise ValueError("this head reads the detector's class scores (class_prior): pass class_logits")
             logits_all = logits_all + self.class_prior(s, class_logits)
+        if allowed is not None:
+            logits_all = logits_all.masked_fill(~allowed, torch.finfo(logits_all.dtype).min)
         alpha = logits_all.softmax(1)
         # attended features: each location's hidden vector weighted by its anchors' attention
         out: Tensor | int = 0
@@ -301,6 +314,18 @@ class GroundedReachHead(nn.Module):
         px = (centre[:, :1] + depth * ray[:, :1]) / self.square_size / self.levels
         py = (centre[:, 1:2] + depth * ray[:, 1:2]) / self.square_size / self.levels
         return px, py, depth
+
+    def over_board(self, boxes: Tensor, camera: Tensor) -> Tensor:
+        """Whether each box [B, N, 4] (input pixels) could be a block's: the ray through its centre
+        meets some block level's plane (a block centre's height) over the board's squares [B, N]."""
+        b, n, _ = boxes.shape
+        sx = self.image_size[0] / self.input_size[0]
+        sy = self.image_size[1] / self.input_size[1]
+        u = ((boxes[..., 0] + boxes[..., 2]) * (sx / 2)).reshape(-1)
+        v = ((boxes[..., 1] + boxes[..., 3]) * (sy / 2)).reshape(-1)
+        px, py, _ = self._hits(u, v, camera.repeat_interleave(n, 0))  # 0..1 on the board
+        inside = (px >= 0) & (px <= 1) & (py >= 0) & (py <= 1)
+        return inside.any(1).view(b, n)
 
     def geometry(self, box: Tensor, camera: Tensor | None) -> Tensor:
         """Features of the attended box [B, 4] (x1 y1 x2 y2, input pixels)."""
@@ -382,7 +407,15 @@ class GroundedReachHead(nn.Module):
         with probability `teacher_forcing`, so that the joints MLP learns the geometry from clean
         boxes while the attention is still learning where the target is."""
         s = self.sentence_vector(encoding, mask)
-        logits, feats, hidden = self.attend(features, s, class_logits)
+        allowed = None
+        if self.on_board and not self.training:
+            if camera is None:
+                raise ValueError("on_board: this head takes the camera of every image")
+            # the named block stands on the board: the anchors off it are no candidates, so that a
+            # distractor beside the board cannot be attended; in training every anchor stays in the
+            # softmax, so that the grounding loss still teaches the tower to tell a block from a toy
+            allowed = self.over_board(boxes, camera)
+        logits, feats, hidden = self.attend(features, s, class_logits, allowed)
         if self.decode == "mode" and not self.training:
             box = boxes[torch.arange(len(boxes), device=boxes.device), logits.argmax(1)]
         else:

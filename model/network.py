@@ -314,6 +314,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
             norm_layer=head_norm_layer(config.norm),
             num_classes=config.num_classes if config.uses_class_prior else 0,
             decode=vm.decode,
+            on_board=vm.on_board,  # the grounded head's alone (check_values: with the camera)
             level_features=vm.level_features,
             block_levels=vm.block_levels,
             sentence_levels=vm.sentence_levels,

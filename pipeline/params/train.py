@@ -94,7 +94,8 @@ SECTION: dict[str, Spec] = {
                 rules_of(
                     VISUOMOTOR,
                     *("fusion", "reach", "teacher_forcing", "feature_dim", "replay", "replay_batch", "class_prior"),
-                    *("decode", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone", "camera"),
+                    *("decode", "on_board", "level_features", "block_levels", "sentence_levels", "camera"),
+                    "sentence_levels_alone",
                     *("visual_nodes", "semantic_nodes", "hidden", "pooled_size"),
                 )
             ),

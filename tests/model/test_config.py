@@ -92,7 +92,8 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
     # an added key is written where it differs from its default: params.yaml sets level_features
-    assert [key for key in flat if key in ADDED_KEYS] == ["level_features", "block_levels", "sentence_levels"]
+    added = ["on_board", "level_features", "block_levels", "sentence_levels"]
+    assert [key for key in flat if key in ADDED_KEYS] == added
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
         value = dotted(train, where)
@@ -129,11 +130,12 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
         block_levels=True,
         sentence_levels=True,
         sentence_levels_alone=True,
+        on_board=True,
     )
     cfg = ModelConfig(visuomotor=vm, crop=True, crop_outline=True)
     flat = cfg.to_dict()
     assert flat["level_features"] is True and flat["block_levels"] is True and flat["sentence_levels"] is True
-    assert flat["sentence_levels_alone"] is True and flat["crop_outline"] is True
+    assert flat["sentence_levels_alone"] is True and flat["crop_outline"] is True and flat["on_board"] is True
     assert list(flat) == [key for key, _, _ in FLAT_KEYS]  # in their places, after decode
     assert ModelConfig.from_dict(json.loads(json.dumps(flat))) == cfg
     assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig()).to_dict()
@@ -197,7 +199,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 11 + 3 + 6 + 17 + 4
+    assert checked == 11 + 3 + 6 + 18 + 4
 
 
 @pytest.mark.parametrize(

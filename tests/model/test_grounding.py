@@ -317,3 +317,68 @@ def test_block_levels_read_every_matched_anchor_at_its_location() -> None:
     assert float(none) == 0.0
     with pytest.raises(ValueError, match="level_features"):
         head(reach="cell", block_levels=True)
+
+
+def _camera(calib) -> torch.Tensor:
+    return torch.from_numpy(camera_vector(scaled_camera(calib, IMAGE)).astype(np.float64))[None]
+
+
+def _boxes_at(calib, points: np.ndarray, half: float = 4.0) -> torch.Tensor:
+    """Boxes [1, N, 4] (input pixels) of 2 * half px around the projections of board points [N, 3]."""
+    uv = project_board_points(calib, points, IMAGE) * np.array([INPUT[0] / IMAGE[0], INPUT[1] / IMAGE[1]])
+    return torch.from_numpy(np.concatenate([uv - half, uv + half], 1))[None]
+
+
+def test_over_board_admits_every_block_centre_displaced_to_its_squares_edge() -> None:
+    board, calib = BOARD, look_at_calibration(BOARD)
+    x, y, z = np.meshgrid(np.arange(board.squares), np.arange(board.squares), np.arange(board.levels), indexing="ij")
+    centres = board.cell_centre(x.ravel(), y.ravel(), z.ravel())
+    # render.noise.displacement: +- 1 cm along each board axis, a third of a square
+    shifted = np.concatenate([centres + [dx, dy, 0.0] for dx in (-0.01, 0.01) for dy in (-0.01, 0.01)])
+    ok = head(camera=True).double().over_board(_boxes_at(calib, shifted), _camera(calib))
+    assert ok.shape == (1, len(shifted)) and bool(ok.all())
+
+
+def test_over_board_is_true_where_the_ray_meets_a_block_levels_plane_over_the_squares() -> None:
+    """Points on the table around the board: admitted exactly where the line from the camera to
+    the point crosses some block centre's height (level + 0.5 blocks) above the squared area."""
+    board, calib = BOARD, look_at_calibration(BOARD)
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-0.35, board.side + 0.35, (400, 2)), np.zeros(400)]
+    R = scaled_camera(calib, IMAGE)["R"]
+    eye = -R.T @ np.asarray(calib["tvec"])
+    heights = (np.arange(board.levels) + 0.5) * board.block_size
+    t = (heights[None] - eye[2]) / (points[:, 2:3] - eye[2])  # [N, levels] along eye -> point
+    cut = eye[None, None, :2] + t[..., None] * (points[:, None, :2] - eye[None, None, :2])
+    inside = ((cut >= 0) & (cut <= board.side)).all(-1)
+    margin = np.minimum(np.abs(cut), np.abs(cut - board.side)).min(-1).min(-1)
+    clear = margin > 1e-3  # leave out the cuts within a millimetre of an edge
+    expected = inside.any(1)
+    got = head(camera=True).double().over_board(_boxes_at(calib, points), _camera(calib))[0].numpy()
+    assert clear.sum() > 350 and 0.2 < expected[clear].mean() < 0.8
+    np.testing.assert_array_equal(got[clear], expected[clear])
+
+
+def test_on_board_leaves_the_anchors_off_the_board_out_of_the_attention_at_inference_only() -> None:
+    torch.manual_seed(0)
+    board, calib = BOARD, look_at_calibration(BOARD)
+    h = head(camera=True, on_board=True, decode="mode").double()
+    feats = [torch.rand(1, 16, 2, 3, dtype=torch.float64)]
+    n = 2 * 3 * 9
+    beside = np.array([[-0.3, board.side / 2, 0.0]] * (n // 2))  # on the table, 30 cm left of the board
+    on = board.cell_centre(np.arange(n - n // 2) % board.squares, 3, 0)
+    boxes = _boxes_at(calib, np.concatenate([beside, on]))
+    enc, mask = torch.rand(1, 4, 8, dtype=torch.float64), torch.ones(1, 4, dtype=torch.bool)
+    lowest = torch.finfo(torch.float64).min
+    h.train()
+    logits = h(feats, enc, mask, boxes, _camera(calib))[1]
+    assert bool((logits > lowest).all())  # training: every anchor in the softmax
+    h.eval()
+    with torch.no_grad():
+        logits = h(feats, enc, mask, boxes, _camera(calib))[1]
+    assert bool((logits[0, : n // 2] == lowest).all()) and bool((logits[0, n // 2 :] > lowest).all())
+    assert int(logits.argmax(1)) >= n // 2
+    with pytest.raises(ValueError, match="camera"):
+        head(camera=False, on_board=True)
+    with pytest.raises(ValueError, match="camera"):
+        h(feats, enc, mask, boxes, None)

@@ -346,3 +346,29 @@ def test_the_step_profile_sums_each_operators_self_time_into_its_kind():
     assert [o["name"] for o in s["top_ops"]] == ["aten::convolution_backward", "aten::mkldnn_convolution"]
     with pytest.raises(ValueError, match="steps must be positive"):
         summarise(ops, steps=0)
+
+
+def test_a_grounded_copy_changes_the_config_and_keeps_the_weights(tmp_path):
+    """bench.decoding / bench.on_board evaluate a copy of the model file with an inference option
+    of the grounded head set otherwise; a head without it is refused by name."""
+    import torch
+
+    from bench.decoding import grounded_copy
+    from model.checkpoint import load, save_model
+    from model.network import build_model
+    from model.vocab import Tokenizer
+    from tests.fixtures.project import tiny_config
+
+    torch.manual_seed(0)
+    tok = Tokenizer.build(["pick up the red cube"])
+    common = {"input_size": (248, 136), "vocab_size": len(tok), "max_tokens": 8, "fpn_channels": 32}
+    cfg = tiny_config(**common, fusion="grounded", camera=True, loss_ground=1.0)
+    save_model(tmp_path / "grounded" / "model.pt", build_model(cfg).eval(), cfg, tok, step=1)
+    copy = grounded_copy(tmp_path / "grounded", {"on_board": True, "decode": "mode"}, tmp_path / "copy")
+    before, after = load(tmp_path / "grounded"), load(copy)
+    assert not before.visuomotor.on_board and after.visuomotor.on_board and after.visuomotor.decode == "mode"
+    assert all(torch.equal(a, b) for a, b in zip(before.state_dict().values(), after.state_dict().values()))
+    pooled = tiny_config(**common, fusion="pooled", pooled_size=(3, 4))
+    save_model(tmp_path / "pooled" / "model.pt", build_model(pooled).eval(), pooled, tok, step=1)
+    with pytest.raises(SystemExit, match="fusion 'pooled': on_board: options of the grounded head"):
+        grounded_copy(tmp_path / "pooled", {"on_board": True}, tmp_path / "copy2")

@@ -317,6 +317,18 @@ RECIPES["v8-seed2"] = (
     {"train.seed": 2},
 )
 
+# Every recipe recorded before visuomotor.on_board (issue 19, twentieth session) attended over every
+# anchor at inference, those beside the board included
+BEFORE_ON_BOARD: dict[str, Any] = {"train.visuomotor.on_board": False}
+RECIPES = {name: (what, {**BEFORE_ON_BOARD, **overrides}) for name, (what, overrides) in RECIPES.items()}
+
+# Recipes of params.yaml as cpu-profile-v9 has it (v8 + visuomotor.on_board, an inference option: its
+# training is v8's; `python -m bench.on_board` evaluates any checkpoint both ways)
+RECIPES["v9-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v9) with train.seed 1: its second seed",
+    {"train.seed": 1},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
