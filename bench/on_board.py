@@ -58,7 +58,9 @@ def draw_sheet(checkpoint: Path, path: Path) -> Path:
     if not getattr(model.visuomotor, "camera", False):
         raise SystemExit(f"{checkpoint}: not a grounded head with the camera: no anchor's ray to cast")
     cfg, shards = model.config, ROOT / stage_paths("evaluate")["shards"]
-    wanted = {"val": None, "train": set(load_params(backgrounds.SECTION)["backgrounds"]["distractors"])}
+    bg_params = load_params(backgrounds.SECTION)["backgrounds"]
+    val = set(bg_params["val"])
+    wanted = {"val": val, "train": set(bg_params["distractors"]) - val}
     panels: list[tuple[str, Any, Any]] = []
     for split, only in wanted.items():
         rows = ShardDataset(
@@ -68,11 +70,13 @@ def draw_sheet(checkpoint: Path, path: Path) -> Path:
         seen: set[str] = set()
         for sample in rows:
             bg = sample["sample_id"].split("_")[1]
-            if bg in seen or (only is not None and bg not in only):
+            if bg in seen or bg not in only:
                 continue
             seen.add(bg)
             image = sample["image"].permute(1, 2, 0).numpy()
             panels.append((f"{bg} ({split})", image, admitted(model.visuomotor, sample["camera"], cfg.input_size)))
+            if seen == only:  # one sample of each is enough: decode no more
+                break
     plt = _plt()
     cols = 3
     fig, axes = plt.subplots((len(panels) + cols - 1) // cols, cols, figsize=(4.2 * cols, 2.8 * len(panels) / cols))
