@@ -123,6 +123,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   backbone: resnet10     # resnet10 (torchvision's ResNet, 1 block per stage)|18|34|50|101|152, mobilenet_v2, mobilenet_v3_large|small, densenet121 (paper: resnet152)
   pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
   norm: group            # group: GroupNorm in backbone, FPN and heads (from scratch, any batch); auto: BN, frozen with pretrained weights; batch|frozen
+  stem: resnet           # resnet: torchvision's 7 x 7 stride-2 convolution + 3 x 3 max-pool (paper); patch: one 4 x 4 stride-4 convolution (ResNets, random init)
   trainable_layers: 5    # ResNet stages that train (5 = all)
   fpn_channels: 64       # FPN and head width (paper: 256)
   pyramid_levels: 3      # 3: P3-P5 (blocks are 8-17 px in the crop); 5: P3-P7 (paper)

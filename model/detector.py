@@ -20,9 +20,8 @@ from torchvision.ops.feature_pyramid_network import ExtraFPNBlock, LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from core.errors import InputError
-from model.config import ModelConfig
+from model.config import RESNETS, ModelConfig
 
-RESNETS = ("resnet10", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
 # resnet10: torchvision's ResNet with one BasicBlock per stage (no torchvision weights: from scratch)
 RESNET_LAYERS = {"resnet10": [1, 1, 1, 1]}
 
@@ -123,6 +122,21 @@ def head_norm_layer(norm: str) -> Callable[[int], nn.Module] | None:
     return group_norm if norm == "group" else None
 
 
+PATCH = 4  # the patch stem's kernel and stride: C1 at the resnet stem's stride 4 (conv 2 x max-pool 2)
+
+
+def patch_stem(net: nn.Module) -> nn.Module:
+    """`net` (a torchvision ResNet) with its stem as one 4 x 4 stride-4 convolution onto conv1's
+    channels and no max-pool: ~1/12 of the 7 x 7 convolution's multiply-adds at stride 2, and
+    neither the max-pool nor its backward (issue 19: ~21 % of the CPU profile's step)."""
+    resnet_net = cast(Any, net)
+    conv = nn.Conv2d(3, resnet_net.conv1.out_channels, kernel_size=PATCH, stride=PATCH, bias=False)
+    nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")  # as torchvision's ResNet
+    resnet_net.conv1 = conv
+    resnet_net.maxpool = nn.Identity()
+    return net
+
+
 def build_backbone(
     name: str,
     norm: str = "auto",
@@ -130,18 +144,26 @@ def build_backbone(
     pretrained: str | os.PathLike | None = None,
     out_channels: int = 256,
     levels: int = 5,
+    stem: str = "resnet",
 ) -> BackboneWithFPN:
     """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
     (random init). `levels` 3 gives P3-P5 only. norm 'auto': frozen BN with pretrained weights, trainable BN without;
-    'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch)."""
+    'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch).
+    `stem` 'patch': a ResNet's stem as `patch_stem` makes it."""
     if norm == "auto":
         norm = "frozen" if pretrained else "batch"
     if norm == "group" and name not in RESNETS:
         raise ValueError(f"norm 'group' is available for ResNet backbones, not {name!r}")
+    if stem != "resnet" and name not in RESNETS:
+        raise ValueError(f"stem {stem!r} is available for ResNet backbones, not {name!r}")
     if name in RESNETS:
         kwargs = {"norm_layer": group_norm} if norm == "group" else {}
         net = resnet(name, **kwargs)
+        if stem == "patch":
+            if pretrained:
+                raise ValueError("stem 'patch' has no pretrained weights: torchvision's are the 7 x 7 stem's")
+            patch_stem(net)
         if pretrained:
             load_pretrained(net, pretrained)
         if norm == "frozen":

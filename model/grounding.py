@@ -315,22 +315,27 @@ class GroundedReachHead(nn.Module):
         py = (centre[:, 1:2] + depth * ray[:, 1:2]) / self.square_size / self.levels
         return px, py, depth
 
+    def _stored_scale(self) -> tuple[float, float]:
+        """Stored-image pixels per input pixel (x, y): the camera's K holds in the stored image."""
+        return self.image_size[0] / self.input_size[0], self.image_size[1] / self.input_size[1]
+
+    def _stored(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        """Input pixels (x, y) as stored-image pixels (u, v), where the camera's K holds."""
+        sx, sy = self._stored_scale()
+        return x * sx, y * sy
+
     def over_board(self, boxes: Tensor, camera: Tensor) -> Tensor:
         """Whether each box [B, N, 4] (input pixels) could be a block's: the ray through its centre
         meets some block level's plane (a block centre's height) over the board's squares [B, N]."""
         b, n, _ = boxes.shape
-        sx = self.image_size[0] / self.input_size[0]
-        sy = self.image_size[1] / self.input_size[1]
-        u = ((boxes[..., 0] + boxes[..., 2]) * (sx / 2)).reshape(-1)
-        v = ((boxes[..., 1] + boxes[..., 3]) * (sy / 2)).reshape(-1)
-        px, py, _ = self._hits(u, v, camera.repeat_interleave(n, 0))  # 0..1 on the board
+        u, v = self._stored((boxes[..., 0] + boxes[..., 2]) / 2, (boxes[..., 1] + boxes[..., 3]) / 2)
+        px, py, _ = self._hits(u.reshape(-1), v.reshape(-1), camera.repeat_interleave(n, 0))  # 0..1 on the board
         inside = (px >= 0) & (px <= 1) & (py >= 0) & (py <= 1)
         return inside.any(1).view(b, n)
 
     def geometry(self, box: Tensor, camera: Tensor | None) -> Tensor:
         """Features of the attended box [B, 4] (x1 y1 x2 y2, input pixels)."""
-        sx = self.image_size[0] / self.input_size[0]
-        sy = self.image_size[1] / self.input_size[1]
+        sx, sy = self._stored_scale()
         cx, cy = (box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2
         bw, bh = (box[:, 2] - box[:, 0]).clamp(min=0), (box[:, 3] - box[:, 1]).clamp(min=0)
         plain = torch.stack(
@@ -341,7 +346,7 @@ class GroundedReachHead(nn.Module):
         if camera is None:
             raise ValueError("this model takes the camera (fx, fy, cx, cy, R, t) of every image")
         fx, fy = camera[:, 0], camera[:, 1]
-        u, v = cx * sx, cy * sy  # stored-image pixels, where K holds
+        u, v = self._stored(cx, cy)
         px, py, depth = self._hits(u, v, camera)
         centre = self._rays(camera)[1]
         mw = bw[:, None] * sx * depth / fx[:, None] / self.block_size

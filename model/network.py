@@ -282,7 +282,13 @@ class VisuomotorRetinaNet(RetinaNet):
 def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None) -> VisuomotorRetinaNet:
     """The model of `config`; `pretrained` is an optional torchvision backbone state dict."""
     backbone = build_backbone(
-        config.backbone, config.norm, config.trainable_layers, pretrained, config.fpn_channels, config.pyramid_levels
+        config.backbone,
+        config.norm,
+        config.trainable_layers,
+        pretrained,
+        config.fpn_channels,
+        config.pyramid_levels,
+        config.stem,
     )
     anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     a = config.anchors_per_location
@@ -362,7 +368,13 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
 def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
     """A plain torchvision RetinaNet with the same backbone, anchors and input size (benchmarks)."""
     backbone = build_backbone(
-        config.backbone, config.norm, config.trainable_layers, None, config.fpn_channels, config.pyramid_levels
+        config.backbone,
+        config.norm,
+        config.trainable_layers,
+        None,
+        config.fpn_channels,
+        config.pyramid_levels,
+        config.stem,
     )
     anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     head = build_head(config)

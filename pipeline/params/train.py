@@ -43,6 +43,9 @@ class TrainSection(Section):
         jitter = checked["crop_jitter"]
         if (jitter["scale"] or jitter["shift"]) and checked["frame"] != "board":
             raise ParamsError(f"{key}.crop_jitter", f"{jitter}: the jitter is the board crop's: frame board")
+        if checked["stem"] != "resnet" and checked["pretrained"]:
+            why = "torchvision's pretrained weights are the resnet stem's: a patch stem trains from random weights"
+            raise ParamsError(f"{key}.stem", f"{checked['stem']!r}: {why}")
         try:  # the data give the model its vocabulary, image size and board: stand-ins here, checked when they come
             config_from_params(checked, vocab_size=2, image_size=(990, 540), board=asdict(BoardConfig()))
         except ConfigError as e:
@@ -55,7 +58,7 @@ SECTION: dict[str, Spec] = {
         {
             "backbone": MODEL["backbone"],
             "pretrained": Nullable(Text()),
-            **rules_of(MODEL, "norm", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
+            **rules_of(MODEL, "norm", "stem", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
             "frame": Choice(FRAMES),
             **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
             "crop_jitter": Section({"scale": Float(lo=0, hi=0.5), "shift": Float(lo=0, hi=0.25)}),

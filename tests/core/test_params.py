@@ -252,6 +252,16 @@ def test_floats_are_read_as_dvc_writes_them(tmp_path):
     assert opt["lr"] == 1e-05 and opt["eps"] == 1e-9
 
 
+def test_the_patch_stem_trains_from_random_weights(tmp_path):
+    doc = with_value("train.stem", "patch")
+    assert load_all_params(write(tmp_path, doc))["train"]["stem"] == "patch"
+    doc["train"]["pretrained"] = "imagenet_resnet10.pth"
+    with pytest.raises(ParamsError, match=r"train.stem: 'patch': torchvision's pretrained weights are the resnet"):
+        load_all_params(write(tmp_path, doc))
+    with pytest.raises(ParamsError, match=r"train.stem: 'conv'"):
+        load_all_params(write(tmp_path, with_value("train.stem", "conv")))
+
+
 def test_crop_jitter_needs_the_board_crop(tmp_path):
     doc = with_value("train.crop_jitter.shift", 0.1)
     doc["train"]["frame"] = "image"

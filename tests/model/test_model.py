@@ -10,7 +10,7 @@ from torch.nn import functional as F
 from core.blocks import CLASS_NAMES
 from core.errors import InputError
 from model.checkpoint import encode, load, save_model
-from model.config import ModelConfig, config_from_params
+from model.config import ConfigError, ModelConfig, config_from_params
 from model.detector import build_backbone
 from model.network import LossWeights, build_model
 from model.vocab import Tokenizer
@@ -251,6 +251,31 @@ def test_group_norm_everywhere_and_scaled_anchors():
     assert "GroupNorm" in kinds and "BatchNorm2d" not in kinds and "FrozenBatchNorm2d" not in kinds
     with pytest.raises(ValueError, match="group"):
         build_backbone("mobilenet_v2", norm="group")
+
+
+def test_the_patch_stem_keeps_the_pyramid_and_takes_fewer_multiply_adds():
+    """stem 'patch': one 4 x 4 stride-4 convolution, no max-pool; P3-P5 as the resnet stem gives them."""
+    x = torch.rand(2, 3, 192, 320)
+    resnet_stem = build_backbone("resnet10", "group", 5, None, 64, 3)
+    patch = build_backbone("resnet10", "group", 5, None, 64, 3, stem="patch")
+    conv = patch.body.conv1
+    assert (conv.kernel_size, conv.stride, conv.in_channels, conv.out_channels) == ((4, 4), (4, 4), 3, 64)
+    assert isinstance(patch.body.maxpool, torch.nn.Identity)
+    assert not isinstance(resnet_stem.body.maxpool, torch.nn.Identity)
+    with torch.no_grad():
+        shapes = {k: v.shape for k, v in patch(x).items()}
+        assert shapes == {k: v.shape for k, v in resnet_stem(x).items()}
+        # C1 at stride 4 either way, from 48 instead of 147 inputs per output and at 1/4 of the positions
+        assert patch.body.maxpool(patch.body.conv1(x)).shape == (2, 64, 48, 80)
+    assert conv.weight.numel() < resnet_stem.body.conv1.weight.numel() / 3
+    with pytest.raises(ValueError, match="stem 'patch' is available for ResNet backbones"):
+        build_backbone("mobilenet_v2", stem="patch")
+    with pytest.raises(ValueError, match="no pretrained weights"):
+        build_backbone("resnet18", pretrained="weights.pth", stem="patch")
+    with pytest.raises(ConfigError, match="stem: 'patch': the stem is a ResNet's"):
+        ModelConfig(backbone="mobilenet_v2", stem="patch")
+    # a model config with the resnet stem writes no stem key: checkpoints before it keep their bytes
+    assert "stem" not in ModelConfig().to_dict() and ModelConfig(stem="patch").to_dict()["stem"] == "patch"
 
 
 def test_smooth_l1_beta_is_the_configured_one():

@@ -329,6 +329,16 @@ RECIPES["v9-seed1"] = (
     {"train.seed": 1},
 )
 
+# Issue 19, twenty-first session: fewer FLOPs a step, against params.yaml at 750 iterations each
+RECIPES["v9-short"] = (
+    "params.yaml's recipe (cpu-profile-v9), 750 iterations: the control of patch-stem-short",
+    PRECISION_SHORT,
+)
+RECIPES["patch-stem-short"] = (
+    "v9-short with train.stem patch: one 4 x 4 stride-4 convolution for the 7 x 7 stride-2 one and the max-pool",
+    {**PRECISION_SHORT, "train.stem": "patch"},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
