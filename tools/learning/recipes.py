@@ -338,6 +338,10 @@ RECIPES["patch-stem-short"] = (
     "v9-short with train.stem patch: one 4 x 4 stride-4 convolution for the 7 x 7 stride-2 one and the max-pool",
     {**PRECISION_SHORT, "train.stem": "patch"},
 )
+RECIPES["patch-depth1-short"] = (
+    "patch-stem-short with train.head_depth 1: one conv layer before each detection head's output",
+    {**PRECISION_SHORT, "train.stem": "patch", "train.head_depth": 1},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
