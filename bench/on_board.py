@@ -49,7 +49,7 @@ def draw_sheet(checkpoint: Path, path: Path) -> Path:
     import numpy as np
 
     from core.workspace import stage_paths
-    from evaluation.figures import _plt, save_figure
+    from evaluation.figures import pyplot, save_figure
     from model.checkpoint import load
     from model.data import ShardDataset
     from pipeline.params import backgrounds, load_params
@@ -77,7 +77,7 @@ def draw_sheet(checkpoint: Path, path: Path) -> Path:
             panels.append((f"{bg} ({split})", image, admitted(model.visuomotor, sample["camera"], cfg.input_size)))
             if seen == only:  # one sample of each is enough: decode no more
                 break
-    plt = _plt()
+    plt = pyplot()
     cols = 3
     fig, axes = plt.subplots((len(panels) + cols - 1) // cols, cols, figsize=(4.2 * cols, 2.8 * len(panels) / cols))
     for ax in np.ravel(axes):

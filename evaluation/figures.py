@@ -22,7 +22,8 @@ from evaluation.paper import (
 FIGURES = "evaluate/figures"
 
 
-def _plt():
+def pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only: no display is needed or opened)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -33,7 +34,7 @@ def _plt():
 
 def save_figure(fig: Any, path: Path) -> Path:
     """PNG, atomically; no timestamp metadata (the same data gives the same file)."""
-    plt = _plt()
+    plt = pyplot()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
     plt.close(fig)
@@ -43,7 +44,7 @@ def save_figure(fig: Any, path: Path) -> Path:
 
 def fig_per_class(per_class: Any, path: Path) -> Path:
     """Horizontal bars: our AP per class beside the paper's, instance counts in the labels."""
-    plt = _plt()
+    plt = pyplot()
     names = list(per_class["class"])
     ours = [np.nan if v is None or v != v else v for v in per_class["ap"]]
     paper = [PAPER_CLASS_AP.get(n, (0, np.nan))[1] for n in names]
@@ -70,7 +71,7 @@ def fig_per_class(per_class: Any, path: Path) -> Path:
 
 def fig_pr_curves(detection: Any, class_names: Sequence[str], path: Path) -> Path:
     """Precision-recall curve of every class (4 x 4 small multiples)."""
-    plt = _plt()
+    plt = pyplot()
     k = len(class_names)
     cols = 4
     rows = int(np.ceil(k / cols))
@@ -127,7 +128,7 @@ def _heatmap(
 def fig_heatmaps(per_cell: Any, n: int, path: Path) -> Path:
     """Left: block distribution (visible instances, train + val; normalised to the densest cell
     in parentheses). Right: per-cell mAP (validation instances, mAP in parentheses)."""
-    plt = _plt()
+    plt = pyplot()
     count = np.zeros((n, n))
     norm = np.zeros((n, n))
     mp = np.full((n, n), np.nan)
@@ -154,7 +155,7 @@ def fig_heatmaps(per_cell: Any, n: int, path: Path) -> Path:
 
 def fig_bias_scatter(per_cell: Any, bias: Mapping[str, Any], path: Path) -> Path:
     """Per-cell mAP against per-cell instances, with a quadratic fit as the paper's figure."""
-    plt = _plt()
+    plt = pyplot()
     d = per_cell[[m is not None and m == m for m in per_cell["map"]]]
     fig, ax = plt.subplots(figsize=(6.5, 4))
     ax.plot(d["instances"], d["map"].astype(float), "+", color="#2b6cb0", ms=8, label="cells")
@@ -177,7 +178,7 @@ def fig_bias_scatter(per_cell: Any, bias: Mapping[str, Any], path: Path) -> Path
 
 def fig_joint_errors(errors_deg: np.ndarray, joint_names: Sequence[str], path: Path) -> Path:
     """Histograms of the absolute error of each joint, degrees."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 3, figsize=(10, 5.2), squeeze=False)
     for k, ax in enumerate(axes.ravel()):
         if k >= len(joint_names):
@@ -195,7 +196,7 @@ def fig_joint_errors(errors_deg: np.ndarray, joint_names: Sequence[str], path: P
 
 def fig_mse(metrics: Mapping[str, Any], by_blocks: Any, path: Path) -> Path:
     """Left: our MSE, the two controls and the paper's ablation MSEs. Right: MSE by blocks."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     ax = axes[0]
     names = ["ours", "constant\n(mean train\njoints)", "ours,\nshuffled\nsentences"]
@@ -233,7 +234,7 @@ def fig_mse(metrics: Mapping[str, Any], by_blocks: Any, path: Path) -> Path:
 def fig_reach(distances_m: np.ndarray, radius_m: float, by_same: Any, path: Path) -> Path:
     """Left: grasp-site distance to the target. Right: success and wrong-object rate by the
     number of blocks of the target's class in the scene."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     ax = axes[0]
     ax.hist(distances_m * 1000, bins=40, color="#2b6cb0")
@@ -259,7 +260,7 @@ def fig_examples(examples: Sequence[Mapping[str, Any]], path: Path) -> Path | No
     """The example validation images with their overlays, two per row."""
     if not examples:
         return None
-    plt = _plt()
+    plt = pyplot()
     cols = 2
     rows = int(np.ceil(len(examples) / cols))
     h, w = examples[0]["image"].shape[:2]

@@ -110,17 +110,19 @@ def test_the_full_budget_curves_hold_the_longest_runs_alone(tmp_path: Path) -> N
 def test_a_recipe_keeps_its_curve_style_in_both_figures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import matplotlib.figure
 
+    from evaluation import figures
+
     for name, step, secs in (("short", 50, 1.0), ("long-a", 100, 2.0), ("long-b", 100, 3.0)):
         write_curve_run(tmp_path, name, step, secs)
     drawn: dict[str, dict[str, tuple[str, str]]] = {}
-    save = matplotlib.figure.Figure.savefig
+    save = figures.save_figure
 
-    def record_styles(fig: matplotlib.figure.Figure, path: Path, **kw: object) -> None:
+    def record_styles(fig: matplotlib.figure.Figure, path: Path) -> Path:
         lines = [ln for ax in fig.axes for ln in ax.get_lines()]
         drawn[Path(path).name] = {str(ln.get_label()): (str(ln.get_color()), str(ln.get_linestyle())) for ln in lines}
-        save(fig, path, **kw)
+        return save(fig, path)
 
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record_styles)
+    monkeypatch.setattr(figures, "save_figure", record_styles)
     learning.write_report(tmp_path)
     every, full = drawn["curves.png"], drawn["curves_full_budget.png"]
     assert set(full) == {"long-a", "long-b"} and set(every) == {"short", "long-a", "long-b"}

@@ -342,6 +342,10 @@ RECIPES["patch-depth1-short"] = (
     "patch-stem-short with train.head_depth 1: one conv layer before each detection head's output",
     {**PRECISION_SHORT, "train.stem": "patch", "train.head_depth": 1},
 )
+RECIPES["patch-stem"] = (
+    "params.yaml's recipe (cpu-profile-v9) with train.stem patch at the full budget (patch-stem-short: neutral)",
+    {"train.stem": "patch"},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:

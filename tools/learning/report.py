@@ -186,11 +186,9 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Sty
     """Training losses (dvclive means) of every run: one panel per loss, each recipe drawn in its
     `styles` entry in every panel (and every figure given the same map); `smooth` > 1 draws each
     curve's running mean over that many logged points."""
-    import matplotlib
+    from evaluation.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     keys = ("vis", "cell", "ground", "cls", "reg")
     columns = min(5, max(1, len(runs)))
     legend_inches = 0.2 + 0.15 * -(-len(runs) // columns)  # its rows below the panels, clear of their labels
@@ -221,7 +219,4 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Sty
     if not drawn:
         plt.close(fig)
         return None
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
