@@ -124,6 +124,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   pretrained: null       # path to a torchvision state dict of the backbone (e.g. ImageNet); null = random init
   norm: group            # group: GroupNorm in backbone, FPN and heads (from scratch, any batch); auto: BN, frozen with pretrained weights; batch|frozen
   stem: resnet           # resnet: torchvision's 7 x 7 stride-2 convolution + 3 x 3 max-pool (paper); patch: one 4 x 4 stride-4 convolution (ResNets, random init)
+  width: 32              # a ResNet's channels of the stem and layer1, doubled at each later stage (torchvision's and the paper's: 64; another width trains from random weights): 32 steps 1.9 x faster than 64
   trainable_layers: 5    # ResNet stages that train (5 = all)
   fpn_channels: 64       # FPN and head width (paper: 256)
   pyramid_levels: 3      # 3: P3-P5 (blocks are 8-17 px in the crop); 5: P3-P7 (paper)
@@ -134,7 +135,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   crop_jitter: {scale: 0.0, shift: 0.075}  # (frame board) each training crop's box scaled by up to 1 +- scale and shifted by up to shift of its size (core.crop.jittered_crop): new intrinsics for the camera input, every block kept inside; 0, 0 = off
   input_size: [320, 192] # [width, height] the model sees: the crop's size (paper: the whole image at [990, 540])
   size_divisible: 32     # the batched image is padded to a multiple of this (torchvision's default)
-  iterations: 5400       # ~49 min on an AVX-512 EPYC in bf16, ~80 min on an AVX2-only one in fp32; 43,200 images = 1.44 epochs (paper: 32000)
+  iterations: 6600       # ~61 min on an AVX2-only EPYC in fp32 (14.5-15.6 images/s); 52,800 images = 1.76 epochs (paper: 32000)
   batch_size: 8          # per process (paper: 1)
   precision: auto       # training steps' convolutions (backbone, FPN, detection heads): bf16 autocast or fp32; auto = bf16 where the CPU has AVX512_BF16/AMX or the GPU bf16, else fp32 (emulated bf16 is ~11 x slower); evaluation runs fp32
   samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)

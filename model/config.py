@@ -24,6 +24,7 @@ REACHES = ("regress", "cell")
 DECODES = ("mean", "mode")  # the grounded head at inference (model.grounding)
 NORMS = ("auto", "batch", "frozen", "group")
 STEMS = ("resnet", "patch")  # resnet: 7 x 7 stride-2 conv + 3 x 3 max-pool; patch: one 4 x 4 stride-4 conv
+RESNET_WIDTH = 64  # torchvision's ResNets: channels of the stem and layer1, doubled at each later stage
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
 PartT = TypeVar("PartT", bound="Part")
 
@@ -213,6 +214,7 @@ class ModelConfig(Part):
     size_divisible: int = rule(32, Int(lo=32))  # the batched image is padded to a multiple (torchvision's default)
     norm: str = rule("auto", Choice(NORMS))  # auto: BN, frozen with pretrained weights; group: GroupNorm
     stem: str = rule("resnet", Choice(STEMS))  # a ResNet's layers before layer1 (C1 at stride 4 either way)
+    width: int = rule(RESNET_WIDTH, Int(lo=8))  # a ResNet's channels of the stem and layer1, doubled per stage
     trainable_layers: int = rule(5, Int(lo=0, hi=5))  # ResNet stages left trainable (5 = all, as the paper)
     fpn_channels: int = rule(256, Int(lo=8))
     pyramid_levels: int = rule(5, Int(lo=3, hi=5))  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only
@@ -245,6 +247,8 @@ class ModelConfig(Part):
             raise self.fail("vocab_size", "vocabulary needs <pad> and <unk>")
         if self.stem != "resnet" and self.backbone not in RESNETS:
             raise self.fail("stem", f"the stem is a ResNet's: backbone {self.backbone!r} keeps its own")
+        if self.width != RESNET_WIDTH and self.backbone not in RESNETS:
+            raise self.fail("width", f"the width is a ResNet's: backbone {self.backbone!r} keeps its own")
         if self.crop_outline and not self.crop:
             raise self.fail("crop_outline", "the outline is the board crop's: frame board")
 
@@ -353,7 +357,14 @@ def _added_keys(*keys: str) -> dict[str, Any]:
 # Written to the flat dict only where set (not their default), so that a config which does not use
 # them keeps the checkpoint bytes and the resume fingerprint it had before they existed.
 ADDED_KEYS = _added_keys(
-    "crop_outline", "stem", "on_board", "level_features", "block_levels", "sentence_levels", "sentence_levels_alone"
+    "crop_outline",
+    "stem",
+    "width",
+    "on_board",
+    "level_features",
+    "block_levels",
+    "sentence_levels",
+    "sentence_levels_alone",
 )
 
 

@@ -20,19 +20,45 @@ from torchvision.ops.feature_pyramid_network import ExtraFPNBlock, LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from core.errors import InputError
-from model.config import RESNETS, ModelConfig
+from model.config import RESNET_WIDTH, RESNETS, ModelConfig
 
 # resnet10: torchvision's ResNet with one BasicBlock per stage (no torchvision weights: from scratch)
 RESNET_LAYERS = {"resnet10": [1, 1, 1, 1]}
 
 
-def resnet(name: str, **kwargs: Any) -> nn.Module:
-    """A torchvision ResNet by name, random weights (resnet10 from torchvision's ResNet class)."""
+def resnet(name: str, width: int = RESNET_WIDTH, **kwargs: Any) -> nn.Module:
+    """A torchvision ResNet by name, random weights (resnet10 from torchvision's ResNet class);
+    `width` other than torchvision's 64 as `narrowed` makes it."""
     if name in RESNET_LAYERS:
         from torchvision.models.resnet import BasicBlock, ResNet
 
-        return ResNet(BasicBlock, RESNET_LAYERS[name], **kwargs)
-    return getattr(torchvision.models, name)(weights=None, **kwargs)
+        net = ResNet(BasicBlock, RESNET_LAYERS[name], **kwargs)
+    else:
+        net = getattr(torchvision.models, name)(weights=None, **kwargs)
+    return net if width == RESNET_WIDTH else narrowed(net, width)
+
+
+def narrowed(net: nn.Module, width: int) -> nn.Module:
+    """`net` (a torchvision ResNet) rebuilt `width` channels wide after the stem, doubled at each
+    later stage as torchvision's 64 are: the same blocks per stage through torchvision's own
+    `_make_layer`, initialised as its constructor initialises them. Fewer multiply-adds by about
+    (width / 64) ** 2 (issue 19: the backbone is ~75 % of the CPU profile's convolution FLOPs)."""
+    r = cast(Any, net)
+    block = type(r.layer1[0])
+    blocks = [len(r.layer1), len(r.layer2), len(r.layer3), len(r.layer4)]
+    r.inplanes = width
+    r.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+    r.bn1 = r._norm_layer(width)
+    for i, (count, stride) in enumerate(zip(blocks, (1, 2, 2, 2))):
+        setattr(r, f"layer{i + 1}", r._make_layer(block, width * 2**i, count, stride=stride))
+    r.fc = nn.Linear(width * 8 * block.expansion, r.fc.out_features)
+    for m in net.modules():  # torchvision's ResNet.__init__ (zero_init_residual off)
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
+            nn.init.constant_(m.weight, 1)
+            nn.init.constant_(m.bias, 0)
+    return net
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,8 +135,9 @@ GROUPS = 32  # GroupNorm groups (Wu & He 2018's default)
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
-    """GroupNorm with 32 groups (fewer where the channels do not divide): batch-size independent."""
-    groups = GROUPS
+    """GroupNorm with 32 groups (fewer where the channels do not divide, and at least 2 channels a
+    group, so that a narrow layer's norm is no instance norm): batch-size independent."""
+    groups = min(GROUPS, max(1, channels // 2))
     while channels % groups:
         groups //= 2
     return nn.GroupNorm(groups, channels)
@@ -145,21 +172,27 @@ def build_backbone(
     out_channels: int = 256,
     levels: int = 5,
     stem: str = "resnet",
+    width: int = RESNET_WIDTH,
 ) -> BackboneWithFPN:
     """A torchvision backbone + FPN giving P3-P7 with `out_channels` each (P6/P7 from C5, as
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
     (random init). `levels` 3 gives P3-P5 only. norm 'auto': frozen BN with pretrained weights, trainable BN without;
     'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch).
-    `stem` 'patch': a ResNet's stem as `patch_stem` makes it."""
+    `stem` 'patch': a ResNet's stem as `patch_stem` makes it; `width`: a ResNet's channels after
+    the stem (`narrowed`)."""
     if norm == "auto":
         norm = "frozen" if pretrained else "batch"
     if norm == "group" and name not in RESNETS:
         raise ValueError(f"norm 'group' is available for ResNet backbones, not {name!r}")
     if stem != "resnet" and name not in RESNETS:
         raise ValueError(f"stem {stem!r} is available for ResNet backbones, not {name!r}")
+    if width != RESNET_WIDTH and name not in RESNETS:
+        raise ValueError(f"width {width} is available for ResNet backbones, not {name!r}")
     if name in RESNETS:
         kwargs = {"norm_layer": group_norm} if norm == "group" else {}
-        net = resnet(name, **kwargs)
+        net = resnet(name, width, **kwargs)
+        if width != RESNET_WIDTH and pretrained:
+            raise ValueError(f"width {width} has no pretrained weights: torchvision's are {RESNET_WIDTH} wide")
         if stem == "patch":
             if pretrained:
                 raise ValueError("stem 'patch' has no pretrained weights: torchvision's are the 7 x 7 stem's")
@@ -176,7 +209,7 @@ def build_backbone(
         for pname, p in net.named_parameters():
             if not any(pname.startswith(layer) for layer in train):
                 p.requires_grad_(False)
-        c3 = 128 * cast(Any, net).layer2[-1].expansion  # layer2 (C3) of every torchvision ResNet
+        c3 = 2 * width * cast(Any, net).layer2[-1].expansion  # layer2 (C3) of every torchvision ResNet
         channels = [c3, 2 * c3, 4 * c3]
         return BackboneWithFPN(
             net,

@@ -289,6 +289,7 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
         config.fpn_channels,
         config.pyramid_levels,
         config.stem,
+        config.width,
     )
     anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     a = config.anchors_per_location
@@ -375,6 +376,7 @@ def build_baseline_retinanet(config: ModelConfig) -> RetinaNet:
         config.fpn_channels,
         config.pyramid_levels,
         config.stem,
+        config.width,
     )
     anchors = build_anchor_generator(config.anchors.sizes, config.anchors.ratios, config.anchors.scales)
     head = build_head(config)

@@ -8,6 +8,7 @@ from typing import Any
 
 from core.params import Bool, Choice, Float, Int, Nullable, ParamsError, Section, Seq, Spec, Text
 from model.config import (
+    RESNET_WIDTH,
     AnchorConfig,
     BoardConfig,
     ConfigError,
@@ -46,6 +47,11 @@ class TrainSection(Section):
         if checked["stem"] != "resnet" and checked["pretrained"]:
             why = "torchvision's pretrained weights are the resnet stem's: a patch stem trains from random weights"
             raise ParamsError(f"{key}.stem", f"{checked['stem']!r}: {why}")
+        if checked["width"] != RESNET_WIDTH and checked["pretrained"]:
+            why = (
+                f"torchvision's pretrained weights are {RESNET_WIDTH} channels wide: another width trains from scratch"
+            )
+            raise ParamsError(f"{key}.width", f"{checked['width']!r}: {why}")
         try:  # the data give the model its vocabulary, image size and board: stand-ins here, checked when they come
             config_from_params(checked, vocab_size=2, image_size=(990, 540), board=asdict(BoardConfig()))
         except ConfigError as e:
@@ -58,7 +64,9 @@ SECTION: dict[str, Spec] = {
         {
             "backbone": MODEL["backbone"],
             "pretrained": Nullable(Text()),
-            **rules_of(MODEL, "norm", "stem", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"),
+            **rules_of(
+                MODEL, "norm", "stem", "width", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"
+            ),
             "frame": Choice(FRAMES),
             **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
             "crop_jitter": Section({"scale": Float(lo=0, hi=0.5), "shift": Float(lo=0, hi=0.25)}),

@@ -262,6 +262,21 @@ def test_the_patch_stem_trains_from_random_weights(tmp_path):
         load_all_params(write(tmp_path, with_value("train.stem", "conv")))
 
 
+def test_a_narrower_resnet_trains_from_random_weights(tmp_path):
+    assert load_all_params(write(tmp_path, with_value("train.width", 32)))["train"]["width"] == 32
+    doc = with_value("train.width", 32)
+    doc["train"]["pretrained"] = "imagenet_resnet10.pth"
+    with pytest.raises(ParamsError, match=r"train.width: 32: torchvision's pretrained weights are 64 channels"):
+        load_all_params(write(tmp_path, doc))
+    doc = with_value("train.width", 32)
+    doc["train"]["backbone"] = "mobilenet_v2"
+    doc["train"]["norm"] = "batch"
+    with pytest.raises(ParamsError, match=r"train.width: 32: the width is a ResNet's"):
+        load_all_params(write(tmp_path, doc))
+    with pytest.raises(ParamsError, match=r"train.width: 4"):
+        load_all_params(write(tmp_path, with_value("train.width", 4)))
+
+
 def test_crop_jitter_needs_the_board_crop(tmp_path):
     doc = with_value("train.crop_jitter.shift", 0.1)
     doc["train"]["frame"] = "image"

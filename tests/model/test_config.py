@@ -91,8 +91,8 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     flat = cfg.to_dict()
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
-    # an added key is written where it differs from its default: params.yaml sets level_features
-    added = ["on_board", "level_features", "block_levels", "sentence_levels"]
+    # an added key is written where it differs from its default: params.yaml sets width and level_features
+    added = ["width", "on_board", "level_features", "block_levels", "sentence_levels"]
     assert [key for key in flat if key in ADDED_KEYS] == added
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
@@ -132,7 +132,7 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
         sentence_levels_alone=True,
         on_board=True,
     )
-    cfg = ModelConfig(visuomotor=vm, crop=True, crop_outline=True, backbone="resnet10", stem="patch")
+    cfg = ModelConfig(visuomotor=vm, crop=True, crop_outline=True, backbone="resnet10", stem="patch", width=32)
     flat = cfg.to_dict()
     assert flat["level_features"] is True and flat["block_levels"] is True and flat["sentence_levels"] is True
     assert flat["sentence_levels_alone"] is True and flat["crop_outline"] is True and flat["on_board"] is True
@@ -141,6 +141,7 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
     assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig()).to_dict()
     assert "crop_outline" not in replace(cfg, crop_outline=False).to_dict()
     assert flat["stem"] == "patch" and "stem" not in replace(cfg, stem="resnet").to_dict()
+    assert flat["width"] == 32 and "width" not in replace(cfg, width=64).to_dict()
     with pytest.raises(ValueError, match="crop_outline"):
         replace(cfg, crop=False)
     assert "block_levels" not in replace(cfg, visuomotor=replace(vm, block_levels=False)).to_dict()
@@ -200,7 +201,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 12 + 3 + 6 + 18 + 4
+    assert checked == 13 + 3 + 6 + 18 + 4
 
 
 @pytest.mark.parametrize(

@@ -278,6 +278,68 @@ def test_the_patch_stem_keeps_the_pyramid_and_takes_fewer_multiply_adds():
     assert "stem" not in ModelConfig().to_dict() and ModelConfig(stem="patch").to_dict()["stem"] == "patch"
 
 
+def _conv_multiply_adds(net: torch.nn.Module, x: torch.Tensor) -> tuple[int, dict]:
+    """Multiply-adds of every convolution of one forward of `net` on `x`, and its output."""
+    total = 0
+
+    def count(module, _inputs, output):
+        nonlocal total
+        k = module.weight[0].numel()  # in_channels / groups x kernel
+        total += output.numel() * k
+
+    hooks = [m.register_forward_hook(count) for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        out = net(x)
+    for h in hooks:
+        h.remove()
+    return total, out
+
+
+def test_a_narrower_resnet_keeps_the_pyramid_and_quarters_the_backbone_at_half_width():
+    """width 32: torchvision's blocks at 32 / 64 / 128 / 256 channels, the FPN's P3-P5 unchanged in
+    shape, about a quarter of the backbone's multiply-adds; 64 is torchvision's own ResNet."""
+    x = torch.rand(2, 3, 192, 320)
+    torch.manual_seed(0)
+    wide = build_backbone("resnet10", "group", 5, None, 64, 3)
+    torch.manual_seed(0)
+    same = build_backbone("resnet10", "group", 5, None, 64, 3, width=64)
+    assert all(torch.equal(a, b) for a, b in zip(wide.state_dict().values(), same.state_dict().values()))
+    narrow = build_backbone("resnet10", "group", 5, None, 64, 3, width=32)
+    body = narrow.body
+    assert [body.conv1.out_channels] + [getattr(body, f"layer{i}")[0].conv2.out_channels for i in (1, 2, 3, 4)] == [
+        32,
+        32,
+        64,
+        128,
+        256,
+    ]
+    assert body.bn1.num_groups == 16  # 2 channels a group, as at width 64: no instance norm
+    assert body.layer2[0].downsample[1].num_groups == 32
+    wide_macs, wide_out = _conv_multiply_adds(wide.body, x)
+    narrow_macs, narrow_out = _conv_multiply_adds(body, x)
+    # (1/2)**2 of every convolution's but the first's, which has 3 colours in and so costs 1/2
+    assert 0.26 < narrow_macs / wide_macs < 0.30
+    assert {k: v.shape[1:] for k, v in narrow_out.items()} == {
+        k: (v.shape[1] // 2, *v.shape[2:]) for k, v in wide_out.items()
+    }
+    with torch.no_grad():
+        assert {k: v.shape for k, v in narrow(x).items()} == {k: v.shape for k, v in wide(x).items()}
+    # initialised as torchvision's constructor initialises: unit norms, He-normal convolutions
+    assert torch.equal(body.layer3[0].bn2.weight, torch.ones(128)) and not body.layer3[0].bn2.bias.any()
+    fan_out = body.layer4[0].conv1.weight[0].numel() / body.layer4[0].conv1.in_channels * 256
+    assert body.layer4[0].conv1.weight.std().item() == pytest.approx((2 / fan_out) ** 0.5, rel=0.05)
+    bottleneck = build_backbone("resnet50", "group", 5, None, 64, 3, width=16)
+    assert bottleneck.body.layer2[-1].conv3.out_channels == 4 * 32  # C3 for the FPN: 2 x width x expansion
+    with pytest.raises(ValueError, match="width 32 is available for ResNet backbones"):
+        build_backbone("mobilenet_v2", width=32)
+    with pytest.raises(ValueError, match="width 32 has no pretrained weights"):
+        build_backbone("resnet18", pretrained="weights.pth", width=32)
+    with pytest.raises(ConfigError, match="width: 32: the width is a ResNet's"):
+        ModelConfig(backbone="mobilenet_v2", width=32)
+    # a model config at torchvision's width writes no width key: checkpoints before it keep their bytes
+    assert "width" not in ModelConfig().to_dict() and ModelConfig(width=32).to_dict()["width"] == 32
+
+
 def test_smooth_l1_beta_is_the_configured_one():
     torch.manual_seed(0)
     images, tokens, mask, targets, joints = batch()

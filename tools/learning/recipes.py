@@ -347,6 +347,23 @@ RECIPES["patch-stem"] = (
     {"train.stem": "patch"},
 )
 
+# Issue 19, twenty-third session: a narrower ResNet (train.width) for about (width / 64) ** 2 of the
+# backbone's multiply-adds, judged at the full budget (a 750-iteration run hid the patch stem's mAP cost)
+RECIPES["width32"] = (
+    "params.yaml with train.width 32: the ResNet's stages 32 / 64 / 128 / 256 channels wide "
+    "(torchvision's 64 / 128 / 256 / 512)",
+    {"train.width": 32},
+)
+RECIPES["width32-6600"] = (
+    "width32 at 6,600 iterations (52,800 images, 1.76 epochs): the time width32 saves spent on more data, "
+    "within the 60-minute training budget on the AVX2-only EPYC",
+    {"train.width": 32, "train.iterations": 6600},
+)
+RECIPES["width48"] = (
+    "params.yaml with train.width 48: the ResNet's stages 48 / 96 / 192 / 384 channels wide",
+    {"train.width": 48},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
