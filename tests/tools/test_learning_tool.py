@@ -44,6 +44,18 @@ def test_recipes_recorded_before_v8_keep_centred_crops_and_v8s_seeds_the_shift()
     assert learning.apply_overrides(PARAMS, learning.RECIPES["v8-seed2"][1])["train"]["seed"] == 2
 
 
+def test_recipes_recorded_before_v10_keep_torchvisions_width_and_5400_iterations() -> None:
+    def train(name: str) -> dict:
+        return learning.apply_overrides(PARAMS, learning.RECIPES[name][1])["train"]
+
+    assert (PARAMS["train"]["width"], PARAMS["train"]["iterations"]) == (32, 6600)  # params.yaml is cpu-profile-v10
+    assert learning.apply_overrides(PARAMS, learning.CPU_V1)["train"]["width"] == 64
+    assert (train("v9-seed1")["width"], train("v9-seed1")["iterations"]) == (64, 5400)
+    assert (train("patch-stem")["width"], train("v9-short")["iterations"]) == (64, 750)
+    assert (train("width32")["width"], train("width32")["iterations"]) == (32, 5400)
+    assert (train("width48")["width"], train("width32-6600")["iterations"]) == (48, 6600)
+
+
 def test_the_report_gives_images_seen_and_images_per_second(tmp_path: Path) -> None:
     for name, step, batch, secs, wall_from in (("a", 100, 8, 80.0, 0), ("b", 50, 2, 100.0, 0), ("c", 100, 8, 40.0, 50)):
         run = tmp_path / name

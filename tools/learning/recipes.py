@@ -31,6 +31,7 @@ CPU_V1: dict[str, Any] = {
     "train.fpn_channels": 128,
     "train.batch_size": 2,
     "train.iterations": 3600,
+    "train.width": 64,  # torchvision's ResNet (params.yaml is 32 wide since cpu-profile-v10)
     "train.anchors.sizes": [30, 53, 90, 100, 150],
     "train.anchors.ratios": [0.5, 1.0, 1.5],
     "train.anchors.scales": [1.0, 1.26, 1.587],
@@ -363,6 +364,11 @@ RECIPES["width48"] = (
     "params.yaml with train.width 48: the ResNet's stages 48 / 96 / 192 / 384 channels wide",
     {"train.width": 48},
 )
+
+# Every recipe recorded before params.yaml took train.width 32 at 6,600 iterations (cpu-profile-v10, issue 19,
+# twenty-third session) trained torchvision's width for 5,400 iterations, where it sets neither of its own
+BEFORE_WIDTH: dict[str, Any] = {"train.width": 64, "train.iterations": 5400}
+RECIPES = {name: (what, {**BEFORE_WIDTH, **overrides}) for name, (what, overrides) in RECIPES.items()}
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
