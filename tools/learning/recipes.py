@@ -370,6 +370,12 @@ RECIPES["width48"] = (
 BEFORE_WIDTH: dict[str, Any] = {"train.width": 64, "train.iterations": 5400}
 RECIPES = {name: (what, {**BEFORE_WIDTH, **overrides}) for name, (what, overrides) in RECIPES.items()}
 
+# Recipes of params.yaml as cpu-profile-v10 has it (train.width 32, 6,600 iterations)
+RECIPES["v10-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v10) with train.seed 1: its second seed",
+    {"train.seed": 1},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
