@@ -110,6 +110,9 @@ def test_the_full_budget_curves_hold_the_longest_runs_alone(tmp_path: Path) -> N
 
     runs = [json.loads((tmp_path / n / "summary.json").read_text()) for n in ("short", "long-a", "long-b")]
     assert [r["recipe"] for r in full_budget_runs(runs)] == ["long-a", "long-b"]
+    # a budget that grew keeps the profile before it beside it; a short run stays out
+    grown = [{"recipe": n, "step": s} for n, s in (("v9", 5400), ("v10", 6600), ("v9-short", 750), ("v2", 3600))]
+    assert [r["recipe"] for r in full_budget_runs(grown)] == ["v9", "v10"]
     text = learning.write_report(tmp_path).read_text()
     assert (tmp_path / "curves.png").exists() and (tmp_path / "curves_full_budget.png").exists()
     assert "full budget (100 iterations)" in text

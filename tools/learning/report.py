@@ -136,7 +136,7 @@ def write_report(out_dir: Path = OUT) -> Path:
     fig = plot_curves(full, out_dir / "curves_full_budget.png", styles, smooth=10) if len(full) < len(runs) else None
     if fig is not None:
         lines += [
-            f"The runs at the full budget ({full[0]['step']} iterations) alone, each curve a running mean over "
+            f"The runs at the full budget ({_iterations(full)} iterations) alone, each curve a running mean over "
             "10 logged points:",
             "",
             f"![training losses at the full budget](learning/{fig.name})",
@@ -176,10 +176,20 @@ def _kinds(figures: dict[str, Any]) -> str:
     return "–" if not k else " / ".join(f"{k[name]:.3f}" for name in WRONG_OBJECT_KINDS)
 
 
+FULL_BUDGET_SHARE = 0.75  # a profile's budget grew by a fifth at most (5,400 -> 6,600); short runs train 750
+
+
 def full_budget_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The runs trained for the most iterations of any (the full-budget rows that compare)."""
+    """The runs trained for at least FULL_BUDGET_SHARE of the most iterations of any: the
+    full-budget rows that compare, the profile before the latest budget included."""
     most = max(int(r["step"]) for r in runs)
-    return [r for r in runs if int(r["step"]) == most]
+    return [r for r in runs if int(r["step"]) >= FULL_BUDGET_SHARE * most]
+
+
+def _iterations(runs: list[dict[str, Any]]) -> str:
+    """The runs' iterations: one figure, or the range they span."""
+    steps = sorted({int(r["step"]) for r in runs})
+    return f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}"
 
 
 def plot_curves(runs: list[dict[str, Any]], path: Path, styles: Mapping[str, Style], smooth: int = 1) -> Path | None:
