@@ -188,14 +188,14 @@ def build_backbone(
         raise ValueError(f"stem {stem!r} is available for ResNet backbones, not {name!r}")
     if width != RESNET_WIDTH and name not in RESNETS:
         raise ValueError(f"width {width} is available for ResNet backbones, not {name!r}")
+    if width != RESNET_WIDTH and pretrained:
+        raise ValueError(f"width {width} has no pretrained weights: torchvision's are {RESNET_WIDTH} wide")
+    if stem == "patch" and pretrained:
+        raise ValueError("stem 'patch' has no pretrained weights: torchvision's are the 7 x 7 stem's")
     if name in RESNETS:
         kwargs = {"norm_layer": group_norm} if norm == "group" else {}
         net = resnet(name, width, **kwargs)
-        if width != RESNET_WIDTH and pretrained:
-            raise ValueError(f"width {width} has no pretrained weights: torchvision's are {RESNET_WIDTH} wide")
         if stem == "patch":
-            if pretrained:
-                raise ValueError("stem 'patch' has no pretrained weights: torchvision's are the 7 x 7 stem's")
             patch_stem(net)
         if pretrained:
             load_pretrained(net, pretrained)

@@ -183,6 +183,8 @@ def train(
         if resumed_from:
             truncate_dvclive(live_dir, resumed_from)
         live = Live(dir=str(live_dir), resume=bool(resumed_from), dvcyaml=None, save_dvc_exp=False, report=None)
+        if resumed_from:
+            live.step = step  # dvclive resumes at its saved step + 1; a finished run trains no step to set it
 
     batches = Batches(
         dataset,

@@ -220,6 +220,7 @@ def test_training_reduces_the_loss_and_writes_models(tmp_path):
         data_id="fake",
     )
     assert again.resumed_from == 16 and (tmp_path / "models2" / "model.pt").exists()
+    assert json.loads((tmp_path / "live" / "metrics.json").read_text())["step"] == 16  # not dvclive's resumed 17
 
 
 def test_plateau_reduces_the_learning_rate(tmp_path):
@@ -352,6 +353,8 @@ def test_stage_on_real_shards(tmp_path, monkeypatch):
     assert changed and all(k.startswith("visuomotor.mlp.") or k == "visuomotor.log_sigma" for k in changed)
     run(params, dirs["out"], tmp_path / "again", tmp_path / "state", tmp_path / "l4", dirs["ik"] / "grid.parquet")
     assert (tmp_path / "again" / "model.pt").read_bytes() == refitted
+    # and the summary of the first run: the trained step, not dvclive's resumed step + 1
+    assert (tmp_path / "l4" / "metrics.json").read_bytes() == published[tmp_path / "live" / "metrics.json"]
 
     # a new run that fails mid-training (here: its third batch) leaves the published curves as they were
     import model.training.loop as loop
