@@ -375,6 +375,11 @@ RECIPES["v10-seed1"] = (
     "params.yaml's recipe (cpu-profile-v10) with train.seed 1: its second seed",
     {"train.seed": 1},
 )
+RECIPES["v10-depth1"] = (
+    "params.yaml's recipe (cpu-profile-v10) with train.head_depth 1 (one conv layer before each detection "
+    "head's output: about 1/10 of the step on the AVX2 EPYC) and the time it saves spent on 7,200 iterations",
+    {"train.head_depth": 1, "train.iterations": 7200},
+)
 
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
