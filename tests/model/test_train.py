@@ -220,7 +220,7 @@ def test_training_reduces_the_loss_and_writes_models(tmp_path):
         data_id="fake",
     )
     assert again.resumed_from == 16 and (tmp_path / "models2" / "model.pt").exists()
-    assert json.loads((tmp_path / "live" / "metrics.json").read_text())["step"] == 16  # not dvclive's resumed 17
+    assert json.loads((tmp_path / "live" / "metrics.json").read_text())["step"] == 16  # the trained step, kept
 
 
 def test_plateau_reduces_the_learning_rate(tmp_path):
