@@ -260,7 +260,9 @@ stages:
       - model/grounding.py
       - model/language.py
       - model/network.py
+      - model/pooling.py
       - model/training
+      - model/transform.py
       - model/visuomotor.py
       - model/vocab.py
       - datagen/shards/inputs.py   # the IK table's one reader (the cell head's outputs)
@@ -323,7 +325,9 @@ stages:
       - model/language.py
       - model/metrics.py
       - model/network.py
+      - model/pooling.py
       - model/predict.py
+      - model/transform.py
       - model/visuomotor.py
       - model/vocab.py
       - core/blocks.py

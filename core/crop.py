@@ -139,11 +139,15 @@ class Crop:
         x0, y0 = int(round(self.x0)), int(round(self.y0))
         x1, y1 = int(round(self.x0 + cw)), int(round(self.y0 + ch))
         H, W = image.shape[:2]
-        pad = (max(0, -y0), max(0, y1 - H), max(0, -x0), max(0, x1 - W))
-        if any(pad):
-            image = cv2.copyMakeBorder(image, *pad, cv2.BORDER_CONSTANT, value=(FILL,) * 3)
-            x0, x1, y0, y1 = x0 + pad[2], x1 + pad[2], y0 + pad[0], y1 + pad[0]
-        out = cv2.resize(image[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
+        ya, yb, xa, xb = min(max(y0, 0), H), min(max(y1, 0), H), min(max(x0, 0), W), min(max(x1, 0), W)
+        if ya >= yb or xa >= xb:  # wholly outside the image
+            window = np.full((y1 - y0, x1 - x0, image.shape[2]), FILL, image.dtype)
+        else:  # only the window gets a border, not the whole image (~1 ms less per sample)
+            window = image[ya:yb, xa:xb]
+            pad = (ya - y0, y1 - yb, xa - x0, x1 - xb)
+            if any(pad):
+                window = cv2.copyMakeBorder(window, *pad, cv2.BORDER_CONSTANT, value=(FILL,) * 3)
+        out = cv2.resize(window, (w, h), interpolation=cv2.INTER_AREA)
         if self.outline is not None:
             out[~self.inside()] = FILL
         return out

@@ -14,12 +14,14 @@ import torch
 from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import boxes as box_ops
 
 from model.config import ModelConfig
 from model.detector import build_anchor_generator, build_backbone, build_head, head_norm_layer
 from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
+from model.transform import FixedSizeTransform
 from model.visuomotor import VisuomotorHead
 
 
@@ -72,6 +74,9 @@ class VisuomotorRetinaNet(RetinaNet):
             size_divisible=size_divisible,
             **kwargs,
         )
+        # RetinaNet's own transform: torchvision's default mean and std, or those of kwargs
+        tv = cast(GeneralizedRCNNTransform, self.transform)  # type: ignore[has-type]
+        self.transform = FixedSizeTransform((w, h), tv.image_mean, tv.image_std, size_divisible)
         self.language = language
         self.visuomotor = visuomotor
         self.input_size = (w, h)
@@ -187,7 +192,7 @@ class VisuomotorRetinaNet(RetinaNet):
             assert tokens is not None  # reach needs tokens (checked above in training; its condition in eval)
             token_mask = tokens != 0
         original_sizes = [(int(img.shape[-2]), int(img.shape[-1])) for img in images]
-        image_list, targets = self.transform(list(images), targets if self.training else None)
+        image_list, targets = self.transform(images, targets if self.training else None)
         with self.convolutions():
             features = [f.float() for f in self.backbone(image_list.tensors).values()]
         anchors = self.anchor_generator(image_list, features) if (detect or (reach and self.grounded)) else None

@@ -17,7 +17,7 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -35,6 +35,33 @@ from pipeline.params import backgrounds as backgrounds_params
 from pipeline.params import load_params
 from pipeline.params import train as train_params
 
+if TYPE_CHECKING:
+    from model.data import ShardDataset
+    from model.vocab import Tokenizer
+
+
+def training_dataset(
+    params: Mapping[str, Any], shard_dir: Path, tokenizer: Tokenizer, rows: range | None = None
+) -> ShardDataset:
+    """The train split as the stage reads it: seeded order, the model's input size, the board crop
+    and its jitter (`rows`: the first N rows only)."""
+    from model.data import ShardDataset
+
+    section = params["train"]
+    settings = TrainParams.from_params(section)
+    return ShardDataset(
+        shard_dir,
+        "train",
+        input_size=tuple(section["input_size"]),
+        tokenizer=tokenizer,
+        shuffle=True,
+        seed=settings.seed,
+        batch_size=settings.batch_size,
+        rows=rows,
+        crop=BoardRegion.of_train(section, params["backgrounds"]["board"]),
+        crop_jitter=settings.crop_jitter,
+    )
+
 
 def run(
     params: Mapping[str, Any], shard_dir: Path, models_dir: Path, state_dir: Path, live_dir: Path, ik_grid: Path
@@ -42,7 +69,7 @@ def run(
     """The stage: vocabulary from the train sentences, ShardDataset, train()."""
     from core.shards import read_manifest
     from model.batch import collate
-    from model.data import ShardDataset, sentences
+    from model.data import sentences
 
     log = get_logger(STAGE)
     dist = init_distributed()
@@ -53,18 +80,7 @@ def run(
     tokenizer = build_tokenizer(texts, int(section["language"]["max_tokens"]), shard_dir / "train")
     n_train = int(read_manifest(shard_dir)["splits"]["train"])
     rows = range(min(settings.samples, n_train)) if settings.samples and settings.samples < n_train else None
-    dataset = ShardDataset(
-        shard_dir,
-        "train",
-        input_size=tuple(section["input_size"]),
-        tokenizer=tokenizer,
-        shuffle=True,
-        seed=settings.seed,
-        batch_size=settings.batch_size,
-        rows=rows,
-        crop=BoardRegion.of_train(section, board),
-        crop_jitter=settings.crop_jitter,
-    )
+    dataset = training_dataset(params, shard_dir, tokenizer, rows)
     if rows is not None and dist.main:
         log.info(f"train.samples {settings.samples}: the first {len(rows)} of the {n_train} training samples")
     # the rules across keys (e.g. reach cell needs the camera) were checked with params.yaml

@@ -76,7 +76,8 @@ def cell_index(cells: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device, grid: tuple[int, int]) -> dict[str, Any]:
-    """The model's inputs from a collated batch (`grid`: the board's squares and levels)."""
+    """The model's inputs from a collated batch, as keyword arguments of its forward (`grid`: the
+    board's squares and levels)."""
     return {
         "images": batch["image"].to(device, non_blocking=True),
         "tokens": batch["tokens"].to(device),

@@ -206,17 +206,7 @@ def train(
         while step < settings.iterations:
             batch = next(batches)
             inputs = to_device(batch, device, (config.board.squares, config.board.levels))
-            losses, _ = model(
-                inputs["images"],
-                inputs["tokens"],
-                inputs["token_mask"],
-                inputs["targets"],
-                inputs["joints"],
-                camera=inputs["camera"],
-                target_boxes=inputs["target_boxes"],
-                target_cells=inputs["target_cells"],
-                target_labels=inputs["target_labels"],
-            )
+            losses, _ = model(**inputs)
             if not torch.isfinite(losses["total"]):
                 raise FloatingPointError(
                     f"step {step + 1}: loss {float(losses['total'])} on samples {batch['sample_id']}"

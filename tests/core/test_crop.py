@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -101,6 +102,18 @@ def test_a_crop_box_past_the_image_is_filled_not_shifted() -> None:
     out = crop.apply(np.full((100, 100, 3), 255, np.uint8))
     assert out.shape == (60, 100, 3)
     assert out[0, 0, 0] < 255 and out[-1, -1, 0] < 255 and out[40, 50, 0] == 255
+
+
+@pytest.mark.parametrize("x0, y0", [(-50, -40), (-7, 3), (20, 10), (70, 45), (130, 90), (-130, -90)])
+def test_a_crop_past_the_edges_is_the_crop_of_the_image_in_a_grey_frame(x0: int, y0: int) -> None:
+    """Cropping only the window and its border gives the bits of cropping the image framed in FILL
+    on every side, also for a window partly or wholly outside the image."""
+    image = np.random.default_rng(0).integers(0, 256, (100, 120, 3), np.uint8)
+    crop = Crop(float(x0), float(y0), 0.5, 0.4, (48, 24))  # a 96 x 60 window
+    m = 200
+    framed = cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_CONSTANT, value=(FILL,) * 3)
+    window = framed[m + y0 : m + y0 + 60, m + x0 : m + x0 + 96]
+    assert np.array_equal(crop.apply(image), cv2.resize(window, (48, 24), interpolation=cv2.INTER_AREA))
 
 
 @pytest.mark.parametrize("k", range(7))

@@ -372,3 +372,62 @@ def test_a_grounded_copy_changes_the_config_and_keeps_the_weights(tmp_path):
     save_model(tmp_path / "pooled" / "model.pt", build_model(pooled).eval(), pooled, tok, step=1)
     with pytest.raises(SystemExit, match="fusion 'pooled': on_board: options of the grounded head"):
         grounded_copy(tmp_path / "pooled", {"on_board": True}, tmp_path / "copy2")
+
+
+def test_the_fast_paths_train_to_the_bits_of_torchvisions_parts():
+    """bench.fast_paths' plain model (torchvision's transform, nn.MaxPool2d) and the model as built
+    give bit-equal losses and weights over training steps from the same start."""
+    import torch
+    from torch import nn
+    from torchvision.models.detection.transform import GeneralizedRCNNTransform
+
+    from bench.fast_paths import plain
+    from model.network import build_model
+    from model.pooling import StemMaxPool2d
+    from tests.fixtures.project import tiny_config
+
+    cfg = tiny_config(input_size=(128, 96), vocab_size=12, max_tokens=8, fpn_channels=16, dropout=0.1)
+    models = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        m = build_model(cfg).train()
+        models.append(m if fast else plain(m))
+    assert isinstance(models[0].backbone.body.maxpool, StemMaxPool2d)
+    assert type(models[1].backbone.body.maxpool) is nn.MaxPool2d
+    assert type(models[1].transform) is GeneralizedRCNNTransform
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(2, 3, 96, 128, generator=g)
+    targets = [{"boxes": torch.tensor([[10.0, 12.0, 30.0, 33.0]]), "labels": torch.tensor([1])} for _ in range(2)]
+    tokens = torch.randint(1, 12, (2, 8), generator=g)
+    joints = torch.rand(2, 6, generator=g)
+    opts = [torch.optim.AdamW(m.parameters(), lr=1e-3) for m in models]
+    for step in range(3):
+        totals = []
+        for m, opt in zip(models, opts):
+            torch.manual_seed(step)
+            losses, _ = m(images, tokens, tokens != 0, targets, joints)
+            opt.zero_grad()
+            losses["total"].backward()
+            opt.step()
+            totals.append(losses["total"].detach())
+        assert torch.equal(totals[0], totals[1])
+    assert all(torch.equal(a, b) for a, b in zip(models[0].state_dict().values(), models[1].state_dict().values()))
+
+
+def test_the_loader_cost_sorts_each_step_by_the_batch_it_trained_on():
+    """bench.loader_cost: step i runs from times[i - 1] to times[i] on draw i; the first two steps
+    of each phase and the first `skip` of the run are left out."""
+    from bench.loader_cost import KINDS, step_times_by_kind
+
+    phase = 4
+    kinds = [KINDS[(i // phase) % 3] for i in range(24)]
+    seconds = {"loader": 7.0, "repeat_drawing": 6.0, "repeat": 5.0}
+    durations = [seconds[k] for k in kinds]
+    times = [sum(durations[: i + 1]) for i in range(24)]
+    # kept from step 4: 6, 7 (repeat_drawing), 10, 11 (repeat), 14, 15 (loader), 18, 19, 22, 23
+    assert step_times_by_kind(times, kinds, phase, skip=4) == {
+        "loader": [7.0] * 2,
+        "repeat_drawing": [6.0] * 4,
+        "repeat": [5.0] * 4,
+    }
+    assert step_times_by_kind(times, kinds, phase, skip=0)["loader"] == [7.0] * 4  # and 2, 3
