@@ -57,9 +57,8 @@ def setup(profile: str, batches: int) -> tuple[dict[str, Any], list[dict[str, An
     from model.network import build_model
     from model.training import TrainParams, make_optimizer
     from model.training.batches import to_device
-    from model.training.loop import build_tokenizer
+    from model.training.loop import build_tokenizer, training_dataset
     from model.training.precision import autocast_dtype, resolve_precision
-    from pipeline.train import training_dataset
 
     params = profile_params(profile)
     section = params["train"]

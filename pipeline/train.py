@@ -17,50 +17,22 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from core.cli import stage_main
-from core.crop import BoardRegion
 from core.errors import InputError
 from core.files import publish_dir
 from core.log import get_logger
 from datagen.shards.inputs import cell_joints
 from model.config import config_from_params
 from model.training.distributed import init_distributed
-from model.training.loop import STAGE, Outcome, build_tokenizer, train
+from model.training.loop import STAGE, Outcome, build_tokenizer, train, training_dataset
 from model.training.params import TrainParams
 from pipeline.params import backgrounds as backgrounds_params
 from pipeline.params import load_params
 from pipeline.params import train as train_params
-
-if TYPE_CHECKING:
-    from model.data import ShardDataset
-    from model.vocab import Tokenizer
-
-
-def training_dataset(
-    params: Mapping[str, Any], shard_dir: Path, tokenizer: Tokenizer, rows: range | None = None
-) -> ShardDataset:
-    """The train split as the stage reads it: seeded order, the model's input size, the board crop
-    and its jitter (`rows`: the first N rows only)."""
-    from model.data import ShardDataset
-
-    section = params["train"]
-    settings = TrainParams.from_params(section)
-    return ShardDataset(
-        shard_dir,
-        "train",
-        input_size=tuple(section["input_size"]),
-        tokenizer=tokenizer,
-        shuffle=True,
-        seed=settings.seed,
-        batch_size=settings.batch_size,
-        rows=rows,
-        crop=BoardRegion.of_train(section, params["backgrounds"]["board"]),
-        crop_jitter=settings.crop_jitter,
-    )
 
 
 def run(

@@ -6,7 +6,7 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -15,12 +15,14 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from core.crop import BoardRegion
 from core.errors import InputError
 from core.files import write_json
 from core.log import Stopwatch, get_logger
 from core.rng import rng_for
 from model.checkpoint import model_record, save_record, unwrap
 from model.config import ModelConfig
+from model.data import ShardDataset
 from model.grounding import GroundedReachHead
 from model.network import build_model, parameter_count
 from model.training.batches import Batches, to_device
@@ -53,6 +55,27 @@ def build_tokenizer(sentences: list[str], max_tokens: int, source: str | os.Path
             f"raise train.language.max_tokens (now {max_tokens})",
         )
     return tok
+
+
+def training_dataset(
+    params: Mapping[str, Any], shard_dir: str | Path, tokenizer: Tokenizer, rows: range | None = None
+) -> ShardDataset:
+    """The train split as the stage reads it: seeded order, the model's input size, the board crop
+    and its jitter (`rows`: the first N rows only)."""
+    section = params["train"]
+    settings = TrainParams.from_params(section)
+    return ShardDataset(
+        shard_dir,
+        "train",
+        input_size=tuple(section["input_size"]),
+        tokenizer=tokenizer,
+        shuffle=True,
+        seed=settings.seed,
+        batch_size=settings.batch_size,
+        rows=rows,
+        crop=BoardRegion.of_train(section, params["backgrounds"]["board"]),
+        crop_jitter=settings.crop_jitter,
+    )
 
 
 def fingerprint(config: ModelConfig, settings: TrainParams, data_id: str, world: int) -> str:
