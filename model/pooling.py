@@ -10,7 +10,7 @@ from torch.autograd.function import once_differentiable
 
 
 class _ChannelsLastMaxPool(torch.autograd.Function):
-    """Forward in channels-last memory (vectorised over channels), backward torchvision's NCHW one
+    """Forward in channels-last memory (vectorised over channels), backward PyTorch's NCHW one
     on the same indices: the same outputs and input gradients as F.max_pool2d, ties included."""
 
     @staticmethod
