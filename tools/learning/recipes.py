@@ -381,6 +381,12 @@ RECIPES["v10-depth1"] = (
     {"train.head_depth": 1, "train.iterations": 7200},
 )
 
+RECIPES["v10-bf16-seed1"] = (
+    "params.yaml's recipe (cpu-profile-v10) with train.seed 1 and train.precision bf16: the second seed of "
+    "what `precision: auto` trains on a CPU with AVX512_BF16 (v10-seed1 ran in float32 on an AVX2-only CPU)",
+    {"train.seed": 1, "train.precision": "bf16"},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
