@@ -387,6 +387,12 @@ RECIPES["v10-bf16-seed1"] = (
     {"train.seed": 1, "train.precision": "bf16"},
 )
 
+RECIPES["v10-bf16-seed2"] = (
+    "params.yaml's recipe (cpu-profile-v10) with train.seed 2 and train.precision bf16: the third bf16 seed, "
+    "for the detector's spread (mAP 0.549 / 0.497 on seeds 0 / 1)",
+    {"train.seed": 2, "train.precision": "bf16"},
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
