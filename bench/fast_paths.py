@@ -6,7 +6,8 @@ profile's model on real batches, steps of the two interleaved in one process.
 
 The fast paths, each with the same bits as what it replaces: model/transform.py's batched
 transform (no identity resize, one normalisation of the batch) for torchvision's per-image one,
-and model/pooling.py's channels-last stem max-pool for nn.MaxPool2d. Both models start from the
+and model/pooling.py's stem for torchvision's ReLU then nn.MaxPool2d: the max-pool first, in
+channels-last, then the ReLU on its quarter of the activations. Both models start from the
 same weights and see the same batches and RNG draws; every step's losses must be bit-equal, or
 the bench stops. Pairs alternate their order (A B, B A, ...), so drift of a shared machine falls on
 both alike; prints each one's median milliseconds a step and the median of the pairs' ratios. The
@@ -27,7 +28,8 @@ from bench.figures import run_cli, write_figures
 
 
 def plain(model: Any) -> Any:
-    """`model` with torchvision's transform and nn.MaxPool2d in place of the fast paths."""
+    """`model` with torchvision's transform and stem (ReLU, then nn.MaxPool2d) in place of the fast
+    paths."""
     from torch import nn
     from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
@@ -36,9 +38,12 @@ def plain(model: Any) -> Any:
     model.transform = GeneralizedRCNNTransform(
         h, max(w, h), t.image_mean, t.image_std, size_divisible=t.size_divisible, fixed_size=(w, h)
     )
+    from model.pooling import StemPoolReLU
+
     body = model.backbone.body
-    if hasattr(body, "maxpool") and isinstance(body.maxpool, nn.MaxPool2d):
-        m = body.maxpool
+    if hasattr(body, "maxpool") and isinstance(body.maxpool, StemPoolReLU):
+        m = body.maxpool.pool
+        body.relu = nn.ReLU(inplace=True)  # torchvision's stem: ReLU, then the max-pool
         body.maxpool = nn.MaxPool2d(m.kernel_size, m.stride, m.padding)
     return model
 

@@ -21,7 +21,7 @@ from torchvision.ops.misc import FrozenBatchNorm2d
 
 from core.errors import InputError
 from model.config import RESNET_WIDTH, RESNETS, ModelConfig
-from model.pooling import StemMaxPool2d
+from model.pooling import StemMaxPool2d, StemPoolReLU
 
 # resnet10: torchvision's ResNet with one BasicBlock per stage (no torchvision weights: from scratch)
 RESNET_LAYERS = {"resnet10": [1, 1, 1, 1]}
@@ -179,9 +179,9 @@ def build_backbone(
     RetinaNet's paper). `pretrained`: path to the backbone's torchvision state dict, or None
     (random init). `levels` 3 gives P3-P5 only. norm 'auto': frozen BN with pretrained weights, trainable BN without;
     'group': GroupNorm everywhere (ResNets; the from-scratch recipe, independent of the batch).
-    `stem` 'patch': a ResNet's stem as `patch_stem` makes it, else torchvision's with its max-pool as
-    `StemMaxPool2d` (the same bits, faster on the CPU); `width`: a ResNet's channels after the stem
-    (`narrowed`)."""
+    `stem` 'patch': a ResNet's stem as `patch_stem` makes it, else torchvision's with its ReLU and
+    max-pool as `StemPoolReLU` of a `StemMaxPool2d` (the same bits, faster on the CPU); `width`: a
+    ResNet's channels after the stem (`narrowed`)."""
     if norm == "auto":
         norm = "frozen" if pretrained else "batch"
     if norm == "group" and name not in RESNETS:
@@ -200,8 +200,10 @@ def build_backbone(
         if stem == "patch":
             patch_stem(net)
         else:
-            m = cast(Any, net).maxpool  # torchvision's nn.MaxPool2d(3, 2, 1); no parameters
-            cast(Any, net).maxpool = StemMaxPool2d(m.kernel_size, m.stride, m.padding)
+            r = cast(Any, net)
+            m = r.maxpool  # torchvision's nn.MaxPool2d(3, 2, 1) after its ReLU; no parameters
+            r.relu = nn.Identity()  # the stem's only use of it (each block has its own)
+            r.maxpool = StemPoolReLU(StemMaxPool2d(m.kernel_size, m.stride, m.padding))
         if pretrained:
             load_pretrained(net, pretrained)
         if norm == "frozen":

@@ -1,4 +1,4 @@
-"""The ResNet stem's max-pool, faster on the CPU with the same bits."""
+"""The ResNet stem's ReLU and max-pool, faster on the CPU with the same bits."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+from torch.nn import functional as F
 
 
 class _ChannelsLastMaxPool(torch.autograd.Function):
@@ -52,3 +53,20 @@ class StemMaxPool2d(nn.MaxPool2d):
 
 def _pair(v: Any) -> list[int]:
     return [v, v] if isinstance(v, int) else list(v)
+
+
+class StemPoolReLU(nn.Module):
+    """The stem's max-pool, then its ReLU: torchvision's ReLU-then-pool in the other order.
+
+    max(relu(a), relu(b)) = relu(max(a, b)), so the outputs are the same, and so are the input
+    gradients: where a window's maximum is positive both orders send its gradient to the same
+    first maximum, and where it is not, both give every input of it a zero. The ReLU and its
+    backward then run on the pooled quarter of the stem's activations (v10: [8, 32, 48, 80]
+    instead of [8, 32, 96, 160])."""
+
+    def __init__(self, pool: nn.MaxPool2d) -> None:
+        super().__init__()
+        self.pool = pool
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.pool(x), inplace=True)

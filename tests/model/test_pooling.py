@@ -1,4 +1,5 @@
-"""The stem's channels-last max-pool gives nn.MaxPool2d's outputs and gradients."""
+"""The stem's channels-last max-pool gives nn.MaxPool2d's outputs and gradients, and its pool-then-ReLU
+torchvision's ReLU-then-pool's."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import torch
 from torch import nn
 
 from model.detector import build_backbone
-from model.pooling import StemMaxPool2d
+from model.pooling import StemMaxPool2d, StemPoolReLU
 
 
 @pytest.mark.parametrize("shape", [(2, 8, 31, 40), (1, 3, 16, 16)])
@@ -36,6 +37,33 @@ def test_other_inputs_take_the_plain_pool() -> None:
     assert torch.equal(i, nn.MaxPool2d(3, 2, 1, return_indices=True)(x)[1])
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("pool", [nn.MaxPool2d(3, 2, 1), StemMaxPool2d(3, 2, 1)])
+def test_pool_then_relu_is_relu_then_pool_to_the_bit(dtype: torch.dtype, pool: nn.MaxPool2d) -> None:
+    g = torch.Generator().manual_seed(1)
+    # coarse values: ties among positive maxima and windows of negatives only (all-zero after a ReLU);
+    # the gradient has signed zeros and ties too
+    x = torch.randn(2, 8, 31, 40, generator=g).round(decimals=1).to(dtype)
+    x[:, :, :6] = -x[:, :, :6].abs() - 0.1  # whole windows without a positive value
+    grad = torch.randn(2, 8, 16, 20, generator=g).round(decimals=1).to(dtype)
+    grad[0, 0, 0] = -0.0
+    ref_x, got_x = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    want = nn.MaxPool2d(3, 2, 1)(nn.ReLU(inplace=False)(ref_x))
+    got = StemPoolReLU(pool)(got_x)
+    assert torch.equal(got, want) and got.dtype == dtype
+    (want_dx,) = torch.autograd.grad(want, ref_x, grad)
+    (got_dx,) = torch.autograd.grad(got, got_x, grad)
+    assert torch.equal(got_dx, want_dx)
+    assert torch.equal(
+        got_dx.view(torch.int16 if dtype == torch.bfloat16 else torch.int32),
+        want_dx.view(torch.int16 if dtype == torch.bfloat16 else torch.int32),
+    )  # signed zeros
+    assert (want_dx != 0).any() and (got_x.detach() <= 0).any()
+
+
 def test_resnet_stems_use_it() -> None:
-    assert isinstance(build_backbone("resnet10", "group", width=32).body.maxpool, StemMaxPool2d)
-    assert isinstance(build_backbone("resnet10", "group", stem="patch").body.maxpool, nn.Identity)
+    body = build_backbone("resnet10", "group", width=32).body
+    assert isinstance(body.maxpool, StemPoolReLU) and isinstance(body.maxpool.pool, StemMaxPool2d)
+    assert isinstance(body.relu, nn.Identity)
+    patch = build_backbone("resnet10", "group", stem="patch").body
+    assert isinstance(patch.maxpool, nn.Identity) and isinstance(patch.relu, nn.ReLU)

@@ -383,7 +383,7 @@ def test_the_fast_paths_train_to_the_bits_of_torchvisions_parts():
 
     from bench.fast_paths import plain
     from model.network import build_model
-    from model.pooling import StemMaxPool2d
+    from model.pooling import StemPoolReLU
     from tests.fixtures.project import tiny_config
 
     cfg = tiny_config(input_size=(128, 96), vocab_size=12, max_tokens=8, fpn_channels=16, dropout=0.1)
@@ -392,8 +392,10 @@ def test_the_fast_paths_train_to_the_bits_of_torchvisions_parts():
         torch.manual_seed(0)
         m = build_model(cfg).train()
         models.append(m if fast else plain(m))
-    assert isinstance(models[0].backbone.body.maxpool, StemMaxPool2d)
+    assert isinstance(models[0].backbone.body.maxpool, StemPoolReLU)
+    assert isinstance(models[0].backbone.body.relu, nn.Identity)
     assert type(models[1].backbone.body.maxpool) is nn.MaxPool2d
+    assert type(models[1].backbone.body.relu) is nn.ReLU
     assert type(models[1].transform) is GeneralizedRCNNTransform
     g = torch.Generator().manual_seed(1)
     images = torch.rand(2, 3, 96, 128, generator=g)
