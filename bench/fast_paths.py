@@ -33,13 +33,13 @@ def plain(model: Any) -> Any:
     from torch import nn
     from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
+    from model.pooling import StemPoolReLU
+
     t = model.transform
     w, h = t.fixed_size
     model.transform = GeneralizedRCNNTransform(
         h, max(w, h), t.image_mean, t.image_std, size_divisible=t.size_divisible, fixed_size=(w, h)
     )
-    from model.pooling import StemPoolReLU
-
     body = model.backbone.body
     if hasattr(body, "maxpool") and isinstance(body.maxpool, StemPoolReLU):
         m = body.maxpool.pool
