@@ -53,11 +53,8 @@ def test_pool_then_relu_is_relu_then_pool_to_the_bit(dtype: torch.dtype, pool: n
     assert torch.equal(got, want) and got.dtype == dtype
     (want_dx,) = torch.autograd.grad(want, ref_x, grad)
     (got_dx,) = torch.autograd.grad(got, got_x, grad)
-    assert torch.equal(got_dx, want_dx)
-    assert torch.equal(
-        got_dx.view(torch.int16 if dtype == torch.bfloat16 else torch.int32),
-        want_dx.view(torch.int16 if dtype == torch.bfloat16 else torch.int32),
-    )  # signed zeros
+    bits = torch.int16 if dtype == torch.bfloat16 else torch.int32
+    assert torch.equal(got_dx.view(bits), want_dx.view(bits))  # to the bit: signed zeros too
     assert (want_dx != 0).any() and (got_x.detach() <= 0).any()
 
 
