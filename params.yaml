@@ -129,6 +129,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   fpn_channels: 64       # FPN and head width (paper: 256)
   pyramid_levels: 3      # 3: P3-P5 (blocks are 8-17 px in the crop); 5: P3-P7 (paper)
   head_depth: 2          # conv layers of the classification and regression heads (paper: 4)
+  head_tower: separate   # separate: torchvision's conv tower per detection head (paper); shared: one tower for both (SharedTowerHead)
   frame: board           # board: each image's board crop (core.crop: the board + a full stack, from its calibration); image: the whole image (paper)
   crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
   crop_outline: false    # (frame board) the crop's pixels outside the region's projected outline (convex hull of the board + margin up to a full stack) grey: no block is there, and off-board distractors do not reach the detector
@@ -170,6 +171,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
     layers: 2
     ff_dim: 256
     dropout: 0.1
+    padding: longest     # longest: each batch's sentences padded to its longest (fusion grounded only: it pools the tokens); fixed: to max_tokens (paper, pooled)
   visuomotor:
     fusion: grounded     # grounded: sentence attention over the anchors + camera rays (model/grounding.py); paper: every anchor's nodes; pooled: pyramid pooled
     reach: cell          # (grounded) cell: score the target's grid cell, output its IK joints (model/grounding.py); regress: an MLP regresses the joints

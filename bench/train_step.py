@@ -170,6 +170,8 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
         "pyramid_levels": tr["pyramid_levels"],
         "fpn_channels": tr["fpn_channels"],
         "head_depth": tr["head_depth"],
+        "head_tower": tr["head_tower"],
+        "padding": tr["language"]["padding"],
         "reach": tr["visuomotor"]["reach"],
         "precision": resolve_precision(tr["precision"], torch.device("cpu")),
         "sec_per_step": sec,

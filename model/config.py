@@ -24,6 +24,8 @@ REACHES = ("regress", "cell")
 DECODES = ("mean", "mode")  # the grounded head at inference (model.grounding)
 NORMS = ("auto", "batch", "frozen", "group")
 STEMS = ("resnet", "patch")  # resnet: 7 x 7 stride-2 conv + 3 x 3 max-pool; patch: one 4 x 4 stride-4 conv
+HEAD_TOWERS = ("separate", "shared")  # the detection sub-heads' conv towers: torchvision's two, or one for both
+PADDINGS = ("fixed", "longest")  # the language encoder's width: max_tokens, or each batch's longest sentence
 RESNET_WIDTH = 64  # torchvision's ResNets: channels of the stem and layer1, doubled at each later stage
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
 PartT = TypeVar("PartT", bound="Part")
@@ -112,6 +114,7 @@ class LanguageConfig(Part):
     layers: int = rule(2, Int(lo=1))
     ff_dim: int = rule(256, Int(lo=1))
     dropout: float = rule(0.1, Float(lo=0, hi=1, hi_open=True))
+    padding: str = rule("fixed", Choice(PADDINGS))  # fixed: every sentence to max_tokens; longest: the batch's longest
 
     def check_values(self) -> None:
         if self.d_model % self.heads:
@@ -219,6 +222,7 @@ class ModelConfig(Part):
     fpn_channels: int = rule(256, Int(lo=8))
     pyramid_levels: int = rule(5, Int(lo=3, hi=5))  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only
     head_depth: int = rule(4, Int(lo=1, hi=4))  # conv layers of the classification and regression heads
+    head_tower: str = rule("separate", Choice(HEAD_TOWERS))  # separate: torchvision's two towers; shared: one
     crop: bool = False  # the model sees the board crop of each image (core.crop): params frame: board
     crop_margin: float = rule(0.02, Float(lo=0))  # metres around the board's squared area inside the crop
     crop_outline: bool = rule(False, Bool())  # crop: grey outside the region's projected outline
@@ -251,6 +255,9 @@ class ModelConfig(Part):
             raise self.fail("width", f"the width is a ResNet's: backbone {self.backbone!r} keeps its own")
         if self.crop_outline and not self.crop:
             raise self.fail("crop_outline", "the outline is the board crop's: frame board")
+        if self.language.padding == "longest" and self.visuomotor.fusion != "grounded":
+            why = f"fusion {self.visuomotor.fusion!r} reads every token position (a dense layer max_tokens wide)"
+            raise ConfigError("language.padding", f"'longest' is the grounded fusion's: {why}")
 
     def board_region(self) -> BoardRegion | None:
         """The region the board crop frames (core.crop), or None when the model sees whole images."""
@@ -365,6 +372,8 @@ ADDED_KEYS = _added_keys(
     "block_levels",
     "sentence_levels",
     "sentence_levels_alone",
+    "head_tower",
+    "padding",
 )
 
 

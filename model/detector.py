@@ -275,8 +275,36 @@ class SmoothL1RegressionHead(RetinaNetRegressionHead):
         return sum(losses) / max(1, len(targets))
 
 
+class SharedTowerHead(RetinaNetHead):
+    """torchvision's RetinaNet head with one conv tower for both sub-heads: the classification
+    head's tower (its initialisation) computed once per level, then each sub-head's output conv.
+    Half the head's tower convolutions of torchvision's two towers; the sub-heads keep their
+    losses and outputs (their `conv` is the identity)."""
+
+    def __init__(self, head: RetinaNetHead) -> None:
+        nn.Module.__init__(self)  # not RetinaNetHead's: `head` brings the sub-heads, built and initialised
+        self.tower = head.classification_head.conv
+        self.classification_head, self.regression_head = head.classification_head, head.regression_head
+        self.classification_head.conv = nn.Identity()
+        self.regression_head.conv = nn.Identity()
+
+    def tower_features(self, x: list[torch.Tensor]) -> list[torch.Tensor]:
+        """The shared tower's maps of each pyramid level: both sub-heads' input."""
+        return [self.tower(f) for f in x]
+
+    def forward(self, x: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        t = self.tower_features(x)
+        return {"cls_logits": self.classification_head(t), "bbox_regression": self.regression_head(t)}
+
+
+def head_inputs(head: RetinaNetHead, features: list[torch.Tensor]) -> list[torch.Tensor]:
+    """What the sub-heads take: the shared tower's maps (SharedTowerHead), else the pyramid."""
+    return head.tower_features(features) if isinstance(head, SharedTowerHead) else features
+
+
 def build_head(config: ModelConfig) -> RetinaNetHead:
-    """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1."""
+    """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1;
+    `head_tower` 'shared': one tower for both sub-heads (SharedTowerHead)."""
     norm_layer = head_norm_layer(config.norm)
     head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer)
     head.regression_head = SmoothL1RegressionHead(
@@ -285,7 +313,7 @@ def build_head(config: ModelConfig) -> RetinaNetHead:
     if config.head_depth < 4:  # torchvision builds 4 conv layers; keep the first head_depth
         for sub in (head.classification_head, head.regression_head):
             sub.conv = nn.Sequential(*list(sub.conv)[: config.head_depth])
-    return head
+    return SharedTowerHead(head) if config.head_tower == "shared" else head
 
 
 # ---------------------------------------------------------------------------------------------

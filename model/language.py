@@ -17,7 +17,10 @@ class LanguageEncoder(nn.Module):
 
     Input ids are padded with 0 to at most `max_tokens`; `mask` is True at real tokens. The
     output is `[B, max_tokens, d_model]`, zero at padding positions, so that the visuomotor
-    head's dense layer always sees the same width whatever the sentence length.
+    head's dense layer always sees the same width whatever the sentence length. With `padding`
+    'longest' it is `[B, L, d_model]`, L the batch's longest sentence: the same encodings of the
+    real tokens (the padding is masked out of the attention), for a head that pools the tokens
+    (the grounded head's masked mean); the CPU profile's sentences have ~10 of the 64 tokens.
     """
 
     def __init__(
@@ -29,9 +32,12 @@ class LanguageEncoder(nn.Module):
         layers: int = 2,
         ff_dim: int = 256,
         dropout: float = 0.1,
+        padding: str = "fixed",
     ):
         super().__init__()
-        self.max_tokens = max_tokens
+        if padding not in ("fixed", "longest"):
+            raise ValueError(f"padding {padding!r}: expected 'fixed' or 'longest'")
+        self.max_tokens, self.padding = max_tokens, padding
         self.d_model = d_model
         self.embed = nn.Embedding(vocab_size, d_model, padding_idx=0)
         self.position = nn.Embedding(max_tokens, d_model)
@@ -40,7 +46,8 @@ class LanguageEncoder(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
     def pad(self, tokens: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Right-pad ids and mask to max_tokens; a longer sentence is an error, not truncated."""
+        """Right-pad ids and mask to max_tokens (padding 'longest': cut them to the longest
+        sentence); a sentence longer than max_tokens is an error, not truncated."""
         if tokens.dim() != 2 or tokens.shape != mask.shape:
             raise ValueError(f"tokens {tuple(tokens.shape)} and mask {tuple(mask.shape)}: expected equal [B, L]")
         lengths = mask.sum(1)
@@ -50,17 +57,19 @@ class LanguageEncoder(nn.Module):
             raise ValueError(
                 f"a sentence has {int(lengths.max())} tokens; the model takes at most max_tokens={self.max_tokens}"
             )
-        tokens, mask = tokens[:, : self.max_tokens], mask[:, : self.max_tokens]
-        extra = self.max_tokens - tokens.shape[1]
+        width = int(lengths.max()) if self.padding == "longest" else self.max_tokens
+        tokens, mask = tokens[:, :width], mask[:, :width]
+        extra = width - tokens.shape[1]
         if extra:
             tokens = nn.functional.pad(tokens, (0, extra), value=0)
             mask = nn.functional.pad(mask, (0, extra), value=False)
         return tokens, mask
 
     def forward(self, tokens: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """(encoding [B, max_tokens, d_model] zeroed at padding, padded mask [B, max_tokens])."""
+        """(encoding [B, W, d_model] zeroed at padding, padded mask [B, W]); W = max_tokens, or
+        the longest sentence's tokens (padding 'longest')."""
         tokens, mask = self.pad(tokens, mask.bool())
-        pos = torch.arange(self.max_tokens, device=tokens.device)
+        pos = torch.arange(tokens.shape[1], device=tokens.device)
         x = self.embed(tokens) + self.position(pos)[None]
         x = self.encoder(x, src_key_padding_mask=~mask)
         return x * mask[..., None], mask

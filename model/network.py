@@ -18,7 +18,14 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import boxes as box_ops
 
 from model.config import ModelConfig
-from model.detector import build_anchor_generator, build_backbone, build_head, head_norm_layer
+from model.detector import (
+    SharedTowerHead,
+    build_anchor_generator,
+    build_backbone,
+    build_head,
+    head_inputs,
+    head_norm_layer,
+)
 from model.grounding import GroundedReachHead
 from model.language import LanguageEncoder
 from model.transform import FixedSizeTransform
@@ -94,6 +101,8 @@ class VisuomotorRetinaNet(RetinaNet):
         self.loss_weights = weights
         self.head.regression_head.requires_grad_(weights.reg > 0)
         self.head.classification_head.requires_grad_(weights.cls > 0)
+        if isinstance(self.head, SharedTowerHead):
+            self.head.tower.requires_grad_(weights.reg > 0 or weights.cls > 0)
         self.language.requires_grad_(weights.vis > 0)
         self.visuomotor.requires_grad_(weights.vis > 0)
 
@@ -201,10 +210,11 @@ class VisuomotorRetinaNet(RetinaNet):
             losses: dict[str, Tensor] = {}
             outputs: dict[str, Tensor] = {}
             with self.convolutions():
+                heads_in = head_inputs(self.head, features) if w.cls > 0 or w.reg > 0 else features
                 if w.cls > 0:
-                    outputs["cls_logits"] = self.head.classification_head(features).float()
+                    outputs["cls_logits"] = self.head.classification_head(heads_in).float()
                 if w.reg > 0:
-                    outputs["bbox_regression"] = self.head.regression_head(features).float()
+                    outputs["bbox_regression"] = self.head.regression_head(heads_in).float()
             if detect:
                 assert anchors is not None  # computed whenever detect
                 matched = self.match(targets, anchors)
@@ -301,7 +311,14 @@ def build_model(config: ModelConfig, pretrained: str | os.PathLike | None = None
     head = build_head(config)
     lang, vm, board = config.language, config.visuomotor, config.board
     language = LanguageEncoder(
-        config.vocab_size, lang.max_tokens, lang.d_model, lang.heads, lang.layers, lang.ff_dim, lang.dropout
+        config.vocab_size,
+        lang.max_tokens,
+        lang.d_model,
+        lang.heads,
+        lang.layers,
+        lang.ff_dim,
+        lang.dropout,
+        lang.padding,
     )
     visuomotor: nn.Module
     if vm.fusion == "grounded":

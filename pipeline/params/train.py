@@ -65,7 +65,15 @@ SECTION: dict[str, Spec] = {
             "backbone": MODEL["backbone"],
             "pretrained": Nullable(Text()),
             **rules_of(
-                MODEL, "norm", "stem", "width", "trainable_layers", "fpn_channels", "pyramid_levels", "head_depth"
+                MODEL,
+                "norm",
+                "stem",
+                "width",
+                "trainable_layers",
+                "fpn_channels",
+                "pyramid_levels",
+                "head_depth",
+                "head_tower",
             ),
             "frame": Choice(FRAMES),
             **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
@@ -100,7 +108,9 @@ SECTION: dict[str, Spec] = {
                 {"steps": Int(lo=0), "batch": Int(lo=1), "lr": Float(lo=0, lo_open=True), "support": Bool()}
             ),
             "anchors": Section({**rules_of(ANCHORS, "sizes", "ratios", "scales"), "scale_with_input": Bool()}),
-            "language": Section(rules_of(LANGUAGE, "max_tokens", "d_model", "heads", "layers", "ff_dim", "dropout")),
+            "language": Section(
+                rules_of(LANGUAGE, "max_tokens", "d_model", "heads", "layers", "ff_dim", "dropout", "padding")
+            ),
             "visuomotor": Section(
                 rules_of(
                     VISUOMOTOR,

@@ -132,16 +132,27 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
         sentence_levels_alone=True,
         on_board=True,
     )
-    cfg = ModelConfig(visuomotor=vm, crop=True, crop_outline=True, backbone="resnet10", stem="patch", width=32)
+    cfg = ModelConfig(
+        visuomotor=vm,
+        crop=True,
+        crop_outline=True,
+        backbone="resnet10",
+        stem="patch",
+        width=32,
+        head_tower="shared",
+        language=LanguageConfig(padding="longest"),
+    )
     flat = cfg.to_dict()
     assert flat["level_features"] is True and flat["block_levels"] is True and flat["sentence_levels"] is True
     assert flat["sentence_levels_alone"] is True and flat["crop_outline"] is True and flat["on_board"] is True
     assert list(flat) == [key for key, _, _ in FLAT_KEYS]  # in their places, after decode
     assert ModelConfig.from_dict(json.loads(json.dumps(flat))) == cfg
-    assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig()).to_dict()
+    assert "level_features" not in replace(cfg, visuomotor=VisuomotorConfig(), language=LanguageConfig()).to_dict()
     assert "crop_outline" not in replace(cfg, crop_outline=False).to_dict()
     assert flat["stem"] == "patch" and "stem" not in replace(cfg, stem="resnet").to_dict()
     assert flat["width"] == 32 and "width" not in replace(cfg, width=64).to_dict()
+    assert flat["head_tower"] == "shared" and "head_tower" not in replace(cfg, head_tower="separate").to_dict()
+    assert flat["padding"] == "longest" and "padding" not in replace(cfg, language=LanguageConfig()).to_dict()
     with pytest.raises(ValueError, match="crop_outline"):
         replace(cfg, crop=False)
     assert "block_levels" not in replace(cfg, visuomotor=replace(vm, block_levels=False)).to_dict()
@@ -201,7 +212,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 13 + 3 + 6 + 18 + 4
+    assert checked == 14 + 3 + 7 + 18 + 4
 
 
 @pytest.mark.parametrize(

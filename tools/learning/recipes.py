@@ -393,6 +393,33 @@ RECIPES["v10-bf16-seed2"] = (
     {"train.seed": 2, "train.precision": "bf16"},
 )
 
+# Issue 19, thirty-first session: two levers of v10's step. The sentences padded to their batch's longest
+# (the same encodings of the real tokens: params.yaml's since cpu-profile-v11) and one conv tower for both
+# detection heads (half the heads' tower convolutions; it cost the detector at 750 iterations)
+LONGEST: dict[str, Any] = {"train.language.padding": "longest"}
+SHARED_TOWER: dict[str, Any] = {"train.head_tower": "shared"}
+RECIPES["v10-short"] = (
+    "params.yaml's recipe as cpu-profile-v10 (every sentence padded to 64 tokens), 750 iterations: the control "
+    "of shared-longest-short",
+    PRECISION_SHORT,
+)
+RECIPES["shared-longest-short"] = (
+    "v10-short with train.language.padding longest (each batch's sentences padded to its longest, not to 64 "
+    "tokens) and train.head_tower shared (one conv tower for the classification and box heads)",
+    {**PRECISION_SHORT, **LONGEST, **SHARED_TOWER},
+)
+# Every recipe above padded each sentence to 64 tokens (train.language.padding fixed)
+RECIPES = {
+    name: (what, {"train.language.padding": "fixed", **overrides}) for name, (what, overrides) in RECIPES.items()
+}
+
+# Recipes of params.yaml as cpu-profile-v11 has it (v10 with train.language.padding longest)
+RECIPES["v11-seed1"] = ("params.yaml's recipe (cpu-profile-v11) with train.seed 1: its second seed", {"train.seed": 1})
+RECIPES["shared-tower"] = (
+    "params.yaml's recipe (cpu-profile-v11) with train.head_tower shared: one conv tower for both detection heads",
+    SHARED_TOWER,
+)
+
 
 def apply_overrides(params: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """A deep copy of params with dotted keys set (every key must exist, so a typo fails)."""
