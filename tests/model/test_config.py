@@ -91,8 +91,8 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     flat = cfg.to_dict()
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
-    # an added key is written where it differs from its default: params.yaml sets width and level_features
-    added = ["width", "on_board", "level_features", "block_levels", "sentence_levels"]
+    # an added key is written where it differs from its default: params.yaml sets width, padding, level_features, ...
+    added = ["width", "padding", "on_board", "level_features", "block_levels", "sentence_levels"]
     assert [key for key in flat if key in ADDED_KEYS] == added
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():

@@ -165,6 +165,7 @@ def test_config_round_trip_and_errors():
             "frame": "image",
             "crop_outline": False,
             "anchors": {"sizes": [30, 53, 90, 100, 150], "scale_with_input": False},
+            "language": {"padding": "fixed"},  # the pooled head reads every token position
             "visuomotor": {
                 "fusion": "pooled",
                 "reach": "regress",

@@ -67,6 +67,7 @@ PAPER_PROFILE: dict[str, str] = {
     "train.crop_jitter.scale": "0",  # so is the jitter
     "train.crop_jitter.shift": "0",
     "train.visuomotor.fusion": "paper",
+    "train.language.padding": "fixed",  # the paper's head reads every token position
     "train.visuomotor.reach": "regress",
     "train.visuomotor.level_features": "false",  # per-level logits belong to the cell head
     "train.visuomotor.block_levels": "false",
