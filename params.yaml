@@ -130,6 +130,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   pyramid_levels: 3      # 3: P3-P5 (blocks are 8-17 px in the crop); 5: P3-P7 (paper)
   head_depth: 2          # conv layers of the classification and regression heads (paper: 4)
   head_tower: separate   # separate: torchvision's conv tower per detection head (paper); shared: one tower for both (SharedTowerHead)
+  focal_loss: batched    # batched: the classification loss for the whole batch at once, softplus by log (model.detector; CPU log1p is scalar); torchvision: its per-image loss (paper)
   frame: board           # board: each image's board crop (core.crop: the board + a full stack, from its calibration); image: the whole image (paper)
   crop_margin: 0.015     # metres around the board's squares inside the crop (a noisy edge block sticks out ~1 cm)
   crop_outline: false    # (frame board) the crop's pixels outside the region's projected outline (convex hull of the board + margin up to a full stack) grey: no block is there, and off-board distractors do not reach the detector
@@ -139,6 +140,7 @@ train:                   # the CPU profile: learns from random weights in ~1 h o
   iterations: 6600       # ~61 min on an AVX2-only EPYC in fp32 (14.5-15.6 images/s); 52,800 images = 1.76 epochs (paper: 32000)
   batch_size: 8          # per process (paper: 1)
   precision: auto       # training steps' convolutions (backbone, FPN, detection heads): bf16 autocast or fp32; auto = bf16 where the CPU has AVX512_BF16/AMX or the GPU bf16, else fp32 (emulated bf16 is ~11 x slower); evaluation runs fp32
+  precision_scope: grounding  # grounding: the grounded head's conv tower autocasts too (where fusion is grounded); detector: backbone, FPN and detection heads only (cpu-profile-v11 and before)
   samples: 0             # train on the first N training rows only (0 = all; the fitting probe uses 500)
   seed: 0                # initial weights and data order; the paper's three repetitions are seeds 0, 1, 2
   loss: {reg: 1.0, cls: 1.0, vis: 1.0, ground: 1.0}   # l1 SL1 + l2 FL + l3 MSE (+ grounding, fusion grounded); 0 turns a task off

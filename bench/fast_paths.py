@@ -86,7 +86,7 @@ def setup(profile: str, batches: int) -> tuple[dict[str, Any], list[dict[str, An
         model = build_model(config)
         if name == "torchvision":
             plain(model)
-        model.train_autocast = autocast_dtype(precision)
+        model.set_training_precision(autocast_dtype(precision), settings.precision_scope)
         if config.visuomotor.reach == "cell":
             lower, upper = dataset.joint_lower, dataset.joint_upper
             joints = torch.from_numpy(cell_joints(paths["ik_grid"], *grid, lower, upper))

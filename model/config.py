@@ -25,6 +25,7 @@ DECODES = ("mean", "mode")  # the grounded head at inference (model.grounding)
 NORMS = ("auto", "batch", "frozen", "group")
 STEMS = ("resnet", "patch")  # resnet: 7 x 7 stride-2 conv + 3 x 3 max-pool; patch: one 4 x 4 stride-4 conv
 HEAD_TOWERS = ("separate", "shared")  # the detection sub-heads' conv towers: torchvision's two, or one for both
+FOCAL_LOSSES = ("torchvision", "batched")  # the focal loss: torchvision's per image, or the batch's at once
 PADDINGS = ("fixed", "longest")  # the language encoder's width: max_tokens, or each batch's longest sentence
 RESNET_WIDTH = 64  # torchvision's ResNets: channels of the stem and layer1, doubled at each later stage
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for
@@ -223,6 +224,7 @@ class ModelConfig(Part):
     pyramid_levels: int = rule(5, Int(lo=3, hi=5))  # 5: P3-P7 (RetinaNet, the paper); 3: P3-P5 only
     head_depth: int = rule(4, Int(lo=1, hi=4))  # conv layers of the classification and regression heads
     head_tower: str = rule("separate", Choice(HEAD_TOWERS))  # separate: torchvision's two towers; shared: one
+    focal_loss: str = rule("torchvision", Choice(FOCAL_LOSSES))  # batched: one for the batch, softplus by log
     crop: bool = False  # the model sees the board crop of each image (core.crop): params frame: board
     crop_margin: float = rule(0.02, Float(lo=0))  # metres around the board's squared area inside the crop
     crop_outline: bool = rule(False, Bool())  # crop: grey outside the region's projected outline
@@ -374,6 +376,7 @@ ADDED_KEYS = _added_keys(
     "sentence_levels_alone",
     "head_tower",
     "padding",
+    "focal_loss",
 )
 
 

@@ -1,6 +1,6 @@
 """RetinaNet's parts as the model builds them from torchvision's: ResNet backbones (with the
 resnet10 variant) and their feature pyramid, the norms (frozen batch norm or GroupNorm), the
-anchor generator and the classification and smooth-L1 regression heads."""
+anchor generator and the classification (focal loss) and smooth-L1 regression heads."""
 
 from __future__ import annotations
 
@@ -15,7 +15,11 @@ from torch import nn
 from torchvision.models.detection._utils import _box_loss
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
-from torchvision.models.detection.retinanet import RetinaNetHead, RetinaNetRegressionHead
+from torchvision.models.detection.retinanet import (
+    RetinaNetClassificationHead,
+    RetinaNetHead,
+    RetinaNetRegressionHead,
+)
 from torchvision.ops.feature_pyramid_network import ExtraFPNBlock, LastLevelP6P7
 from torchvision.ops.misc import FrozenBatchNorm2d
 
@@ -275,6 +279,36 @@ class SmoothL1RegressionHead(RetinaNetRegressionHead):
         return sum(losses) / max(1, len(targets))
 
 
+def sigmoid_focal_loss_by_log(inputs: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25) -> torch.Tensor:
+    """torchvision.ops.sigmoid_focal_loss (gamma 2, reduction none) with the cross-entropy's
+    softplus term as log(1 + exp(-|x|)): PyTorch's CPU log1p, which binary_cross_entropy_with_logits
+    uses, is a scalar loop (6.5 ms for a batch's 967,680 logits here; log 1.1 ms). log(1 + e)
+    differs from log1p(e) by at most float32's half ulp of 1 (6e-8), a loss term's rounding aside."""
+    p = torch.sigmoid(inputs)
+    ce = inputs.clamp(min=0) - inputs * targets + torch.log(1 + torch.exp(-inputs.abs()))
+    p_t = p * targets + (1 - p) * (1 - targets)
+    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_t * ce * (1 - p_t) ** 2
+
+
+class BatchedFocalClassificationHead(RetinaNetClassificationHead):
+    """torchvision's classification head whose focal loss is computed for the whole batch at once
+    (sigmoid_focal_loss_by_log): each image's sum over its valid anchors divided by its
+    foreground count, averaged over the images, as torchvision's loss is."""
+
+    def compute_loss(self, targets, head_outputs, matched_idxs):
+        logits = head_outputs["cls_logits"]  # [B, anchors, classes]
+        matched = torch.stack(matched_idxs)
+        foreground = matched >= 0
+        image, anchor = torch.where(foreground)  # image-major, as the concatenation below
+        labels = torch.cat([t["labels"][m[f]] for t, m, f in zip(targets, matched_idxs, foreground)])
+        onehot = torch.zeros_like(logits)
+        onehot[image, anchor, labels] = 1.0
+        valid = (matched != self.BETWEEN_THRESHOLDS)[..., None]
+        loss = torch.where(valid, sigmoid_focal_loss_by_log(logits, onehot), 0.0).sum((1, 2))
+        return (loss / foreground.sum(1).clamp(min=1)).sum() / len(targets)
+
+
 class SharedTowerHead(RetinaNetHead):
     """torchvision's RetinaNet head with one conv tower for both sub-heads: the classification
     head's tower (its initialisation) computed once per level, then each sub-head's output conv.
@@ -304,9 +338,17 @@ def head_inputs(head: RetinaNetHead, features: list[torch.Tensor]) -> list[torch
 
 def build_head(config: ModelConfig) -> RetinaNetHead:
     """torchvision's RetinaNet head (GroupNorm with norm='group') with the configured smooth L1;
-    `head_tower` 'shared': one tower for both sub-heads (SharedTowerHead)."""
+    `focal_loss` 'batched': BatchedFocalClassificationHead, with torchvision's head's initial
+    weights; `head_tower` 'shared': one tower for both sub-heads (SharedTowerHead)."""
     norm_layer = head_norm_layer(config.norm)
     head = RetinaNetHead(config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer)
+    if config.focal_loss == "batched":
+        with torch.random.fork_rng(devices=[]):  # the RNG's later draws stay torchvision's head's
+            batched = BatchedFocalClassificationHead(
+                config.fpn_channels, config.anchors_per_location, config.num_classes, norm_layer=norm_layer
+            )
+        batched.load_state_dict(head.classification_head.state_dict())
+        head.classification_head = batched
     head.regression_head = SmoothL1RegressionHead(
         config.fpn_channels, config.anchors_per_location, config.smooth_l1_beta, norm_layer
     )

@@ -41,6 +41,7 @@ geometry from many samples per step rather than from the batch's two.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import cast
 
@@ -176,6 +177,8 @@ class GroundedReachHead(nn.Module):
         self.camera, self.square_size, self.block_size, self.levels = camera, square_size, block_size, levels
         self.sentence = nn.Linear(d_model, d_model)
         self.tower = GroundingTower(in_channels, num_anchors, d_model, tower_layers, norm_layer)
+        # training steps only (VisuomotorRetinaNet.set_training_precision): the tower's autocast dtype
+        self.tower_autocast: torch.dtype | None = None
         self.feature = nn.Linear(in_channels, feature_dim) if feature_dim else None
         # class_prior (num_classes > 0): which class the sentence names, read against the detector's scores
         self.named_class = glorot_(nn.Linear(d_model, num_classes)) if num_classes else None
@@ -270,9 +273,10 @@ class GroundedReachHead(nn.Module):
         others get the lowest logit)."""
         logits, hidden = [], []
         for f, stride in zip(features, self.strides):
-            lg, x = self.tower(f, s, self.input_size, stride)
-            logits.append(lg)
-            hidden.append(x)
+            with self.tower_precision(f.device.type):
+                lg, x = self.tower(f, s, self.input_size, stride)
+            logits.append(lg.to(f.dtype))  # the features' dtype (no copy where the tower kept it)
+            hidden.append(x.to(f.dtype))
         logits_all = torch.cat(logits, 1)
         if self.named_class is not None:
             if class_logits is None:
@@ -292,6 +296,12 @@ class GroundedReachHead(nn.Module):
             out = out + torch.einsum("bl,bcl->bc", wloc, x.flatten(2))
             i0 += n
         return logits_all, cast(Tensor, out), hidden  # out is a Tensor: the features hold at least one level
+
+    def tower_precision(self, device_type: str) -> contextlib.AbstractContextManager:
+        """Autocast to `tower_autocast` in training (evaluation and prediction: float32)."""
+        if not self.training or self.tower_autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type, dtype=self.tower_autocast)
 
     def _rays(self, camera: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """fx, fy, cx, cy [B] and the camera centre [B, 3] and R^T [B, 3, 3] in the board frame."""

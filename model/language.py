@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from model.config import PADDINGS
+
 
 def masked_mean(encoding: Tensor, mask: Tensor) -> Tensor:
     """The mean [B, d_model] of each sentence's token encodings [B, L, d_model] where mask [B, L] holds."""
@@ -35,8 +37,8 @@ class LanguageEncoder(nn.Module):
         padding: str = "fixed",
     ):
         super().__init__()
-        if padding not in ("fixed", "longest"):
-            raise ValueError(f"padding {padding!r}: expected 'fixed' or 'longest'")
+        if padding not in PADDINGS:
+            raise ValueError(f"padding {padding!r}: expected one of {PADDINGS}")
         self.max_tokens, self.padding = max_tokens, padding
         self.d_model = d_model
         self.embed = nn.Embedding(vocab_size, d_model, padding_idx=0)

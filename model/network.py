@@ -106,6 +106,15 @@ class VisuomotorRetinaNet(RetinaNet):
         self.language.requires_grad_(weights.vis > 0)
         self.visuomotor.requires_grad_(weights.vis > 0)
 
+    def set_training_precision(self, dtype: torch.dtype | None, scope: str = "detector") -> None:
+        """Training steps autocast the detector's convolutions to `dtype` (None: float32); scope
+        'grounding': the grounded head's conv tower too, where the model has one (fusion grounded)."""
+        if scope not in ("detector", "grounding"):
+            raise ValueError(f"precision scope {scope!r}: expected detector or grounding")
+        self.train_autocast = dtype
+        if self.grounded:
+            cast(GroundedReachHead, self.visuomotor).tower_autocast = dtype if scope == "grounding" else None
+
     def convolutions(self) -> contextlib.AbstractContextManager:
         """Autocast to `train_autocast` around the backbone, FPN and detection heads in training
         (their outputs return to float32: losses, grounding and the visuomotor head stay float32)."""

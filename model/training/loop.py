@@ -143,7 +143,7 @@ def train(
     torch.manual_seed(seed)
     model = build_model(config, settings.pretrained).to(device)
     settings = replace(settings, precision=resolve_precision(settings.precision, device))
-    model.train_autocast = autocast_dtype(settings.precision)
+    model.set_training_precision(autocast_dtype(settings.precision), settings.precision_scope)
     if config.visuomotor.reach == "cell":
         if cell_joints is None:
             raise ValueError("a cell head needs the IK table (cell_joints)")
@@ -154,6 +154,7 @@ def train(
             f"{config.visuomotor.fusion}, {parameter_count(model) / 1e6:.1f}M parameters "
             f"(visuomotor head {parameter_count(model.visuomotor) / 1e6:.1f}M), device {device}, "
             f"{d.world} process(es); training convolutions in {settings.precision}"
+            f"{' (the grounding tower too)' if settings.precision_scope == 'grounding' else ''}"
         )
         if settings.pretrained:
             log.info(f"backbone weights from {settings.pretrained}")

@@ -36,6 +36,7 @@ class TrainParams:
     samples: int  # train on the first N rows of the train split only (0 = all)
     refit: RefitParams  # the cell head's last phase (model.training.refit)
     precision: str  # auto | fp32 | bf16 (model.training.precision); the loop stores the resolved one
+    precision_scope: str  # detector | grounding: what `precision` autocasts (model.training.precision)
     crop_jitter: CropJitter  # the training crops' random scale and shift (core.crop.jittered_crop)
 
     def record(self) -> dict[str, Any]:
@@ -44,6 +45,8 @@ class TrainParams:
         out = asdict(self)
         if not self.crop_jitter:
             del out["crop_jitter"]
+        if self.precision_scope == "detector":
+            del out["precision_scope"]
         return out
 
     @classmethod
@@ -78,5 +81,6 @@ class TrainParams:
                 support=bool(train["refit"]["support"]),
             ),
             precision=str(train["precision"]),
+            precision_scope=str(train["precision_scope"]),
             crop_jitter=CropJitter(float(train["crop_jitter"]["scale"]), float(train["crop_jitter"]["shift"])),
         )

@@ -1,11 +1,13 @@
 """The training steps' convolution precision (params.yaml `train.precision`): float32, or bfloat16
-autocast of the backbone, FPN and detection heads (model.network's `convolutions`)."""
+autocast of the backbone, FPN and detection heads (model.network's `convolutions`), and with
+`train.precision_scope` grounding of the grounded head's conv tower too."""
 
 from __future__ import annotations
 
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
+PRECISION_SCOPES = ("detector", "grounding")  # what autocasts: the detector's convolutions, or the grounding tower too
 
 
 def native_bf16(device: torch.device) -> bool:

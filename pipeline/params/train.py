@@ -22,6 +22,7 @@ from model.config import (
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
 PRECISIONS = ("auto", "fp32", "bf16")  # model.training.precision (a test pins them equal)
+PRECISION_SCOPES = ("detector", "grounding")  # likewise
 WORKER_STARTS = ("spawn", "forkserver", "fork")
 FRAMES = ("image", "board")  # what the model sees: the whole image, or its board crop (core.crop)
 MODEL = ModelConfig.rules()
@@ -74,6 +75,7 @@ SECTION: dict[str, Spec] = {
                 "pyramid_levels",
                 "head_depth",
                 "head_tower",
+                "focal_loss",
             ),
             "frame": Choice(FRAMES),
             **rules_of(MODEL, "crop_margin", "crop_outline", "input_size", "size_divisible"),
@@ -81,6 +83,7 @@ SECTION: dict[str, Spec] = {
             "iterations": Int(lo=1),
             "batch_size": Int(lo=1),
             "precision": Choice(PRECISIONS),
+            "precision_scope": Choice(PRECISION_SCOPES),
             "samples": Int(lo=0),
             "seed": Int(lo=0),
             "loss": Section(rules_of(LOSS, "reg", "cls", "vis", "ground")),

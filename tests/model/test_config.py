@@ -91,8 +91,8 @@ def test_the_flat_dict_of_params_yaml_is_todays() -> None:
     flat = cfg.to_dict()
     assert [key for key in flat if key not in ADDED_KEYS] == TODAYS_KEYS
     assert TODAYS_KEYS == [key for key, _, _ in FLAT_KEYS if key not in ADDED_KEYS]
-    # an added key is written where it differs from its default: params.yaml sets width, padding, level_features, ...
-    added = ["width", "padding", "on_board", "level_features", "block_levels", "sentence_levels"]
+    # an added key is written where it differs from its default: params.yaml sets width, focal_loss, padding, ...
+    added = ["width", "focal_loss", "padding", "on_board", "level_features", "block_levels", "sentence_levels"]
     assert [key for key in flat if key in ADDED_KEYS] == added
     assert flat["level_features"] is train["visuomotor"]["level_features"] is True
     for key, where in FROM_TRAIN.items():
@@ -140,6 +140,7 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
         stem="patch",
         width=32,
         head_tower="shared",
+        focal_loss="batched",
         language=LanguageConfig(padding="longest"),
     )
     flat = cfg.to_dict()
@@ -153,6 +154,7 @@ def test_an_added_key_is_written_where_set_and_read_back() -> None:
     assert flat["width"] == 32 and "width" not in replace(cfg, width=64).to_dict()
     assert flat["head_tower"] == "shared" and "head_tower" not in replace(cfg, head_tower="separate").to_dict()
     assert flat["padding"] == "longest" and "padding" not in replace(cfg, language=LanguageConfig()).to_dict()
+    assert flat["focal_loss"] == "batched" and "focal_loss" not in replace(cfg, focal_loss="torchvision").to_dict()
     with pytest.raises(ValueError, match="crop_outline"):
         replace(cfg, crop=False)
     assert "block_levels" not in replace(cfg, visuomotor=replace(vm, block_levels=False)).to_dict()
@@ -212,7 +214,7 @@ def test_every_value_rule_is_the_params_schemas() -> None:
                 checked += 1
             # every model key of the section has its rule here
             assert set(part.rules()) == {x.name for x in fields(part) if not x.metadata.get("constant")}
-    assert checked == 14 + 3 + 7 + 18 + 4
+    assert checked == 15 + 3 + 7 + 18 + 4
 
 
 @pytest.mark.parametrize(

@@ -68,6 +68,8 @@ PAPER_PROFILE: dict[str, str] = {
     "train.crop_jitter.shift": "0",
     "train.visuomotor.fusion": "paper",
     "train.language.padding": "fixed",  # the paper's head reads every token position
+    "train.precision_scope": "detector",  # the paper's head has no grounding tower
+    "train.focal_loss": "torchvision",  # the paper's RetinaNet's loss as torchvision computes it
     "train.visuomotor.reach": "regress",
     "train.visuomotor.level_features": "false",  # per-level logits belong to the cell head
     "train.visuomotor.block_levels": "false",

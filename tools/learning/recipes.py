@@ -414,10 +414,29 @@ RECIPES = {
 }
 
 # Recipes of params.yaml as cpu-profile-v11 has it (v10 with train.language.padding longest)
+RECIPES["v11"] = ("params.yaml's recipe as cpu-profile-v11: the baseline of v12's two levers", {})
 RECIPES["v11-seed1"] = ("params.yaml's recipe (cpu-profile-v11) with train.seed 1: its second seed", {"train.seed": 1})
 RECIPES["shared-tower"] = (
     "params.yaml's recipe (cpu-profile-v11) with train.head_tower shared: one conv tower for both detection heads",
     SHARED_TOWER,
+)
+# Every recipe above autocast the detector's convolutions only and took torchvision's focal loss
+RECIPES = {
+    name: (what, {"train.precision_scope": "detector", "train.focal_loss": "torchvision", **overrides})
+    for name, (what, overrides) in RECIPES.items()
+}
+
+# Recipes of params.yaml as cpu-profile-v12 has it (v11 with the grounding tower in bf16 and the
+# batch's focal loss at once, softplus by log)
+RECIPES["v12-short"] = ("params.yaml's recipe (cpu-profile-v12), 750 iterations: beside v10-short", PRECISION_SHORT)
+RECIPES["v12-seed1"] = ("params.yaml's recipe (cpu-profile-v12) with train.seed 1: its second seed", {"train.seed": 1})
+RECIPES["v12-focal-only"] = (
+    "params.yaml's recipe (cpu-profile-v12) with train.precision_scope detector: the batched focal loss alone",
+    {"train.precision_scope": "detector"},
+)
+RECIPES["v12-tower-only"] = (
+    "params.yaml's recipe (cpu-profile-v12) with train.focal_loss torchvision: the grounding tower in bf16 alone",
+    {"train.focal_loss": "torchvision"},
 )
 
 
