@@ -172,6 +172,8 @@ def one_profile(name: str, warmup: int, reps: int, threads: int) -> dict:
         "head_depth": tr["head_depth"],
         "head_tower": tr["head_tower"],
         "padding": tr["language"]["padding"],
+        "focal_loss": tr["focal_loss"],
+        "precision_scope": tr["precision_scope"],
         "reach": tr["visuomotor"]["reach"],
         "precision": resolve_precision(tr["precision"], torch.device("cpu")),
         "sec_per_step": sec,
