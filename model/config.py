@@ -26,6 +26,7 @@ NORMS = ("auto", "batch", "frozen", "group")
 STEMS = ("resnet", "patch")  # resnet: 7 x 7 stride-2 conv + 3 x 3 max-pool; patch: one 4 x 4 stride-4 conv
 HEAD_TOWERS = ("separate", "shared")  # the detection sub-heads' conv towers: torchvision's two, or one for both
 FOCAL_LOSSES = ("torchvision", "batched")  # the focal loss: torchvision's per image, or the batch's at once
+PRECISION_SCOPES = ("detector", "grounding")  # what training autocasts: the detector, or its grounding tower too
 PADDINGS = ("fixed", "longest")  # the language encoder's width: max_tokens, or each batch's longest sentence
 RESNET_WIDTH = 64  # torchvision's ResNets: channels of the stem and layer1, doubled at each later stage
 ANCHOR_REFERENCE_WIDTH = 990  # image width the paper's anchor sizes were tuned for

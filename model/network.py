@@ -17,7 +17,7 @@ from torchvision.models.detection.retinanet import RetinaNet, RetinaNetHead
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import boxes as box_ops
 
-from model.config import ModelConfig
+from model.config import PRECISION_SCOPES, ModelConfig
 from model.detector import (
     SharedTowerHead,
     build_anchor_generator,
@@ -109,8 +109,8 @@ class VisuomotorRetinaNet(RetinaNet):
     def set_training_precision(self, dtype: torch.dtype | None, scope: str = "detector") -> None:
         """Training steps autocast the detector's convolutions to `dtype` (None: float32); scope
         'grounding': the grounded head's conv tower too, where the model has one (fusion grounded)."""
-        if scope not in ("detector", "grounding"):
-            raise ValueError(f"precision scope {scope!r}: expected detector or grounding")
+        if scope not in PRECISION_SCOPES:
+            raise ValueError(f"precision scope {scope!r}: expected one of {', '.join(PRECISION_SCOPES)}")
         self.train_autocast = dtype
         if self.grounded:
             cast(GroundedReachHead, self.visuomotor).tower_autocast = dtype if scope == "grounding" else None

@@ -7,7 +7,6 @@ from __future__ import annotations
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
-PRECISION_SCOPES = ("detector", "grounding")  # what autocasts: the detector's convolutions, or the grounding tower too
 
 
 def native_bf16(device: torch.device) -> bool:

@@ -8,6 +8,7 @@ from typing import Any
 
 from core.params import Bool, Choice, Float, Int, Nullable, ParamsError, Section, Seq, Spec, Text
 from model.config import (
+    PRECISION_SCOPES,
     RESNET_WIDTH,
     AnchorConfig,
     BoardConfig,
@@ -22,7 +23,6 @@ from model.config import (
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("plateau", "cosine")
 PRECISIONS = ("auto", "fp32", "bf16")  # model.training.precision (a test pins them equal)
-PRECISION_SCOPES = ("detector", "grounding")  # likewise
 WORKER_STARTS = ("spawn", "forkserver", "fork")
 FRAMES = ("image", "board")  # what the model sees: the whole image, or its board crop (core.crop)
 MODEL = ModelConfig.rules()

@@ -10,8 +10,7 @@ import pytest
 import torch
 
 from model.network import build_model
-from model.training.precision import PRECISION_SCOPES, PRECISIONS, autocast_dtype, native_bf16, resolve_precision
-from pipeline.params.train import PRECISION_SCOPES as PARAMS_SCOPES
+from model.training.precision import PRECISIONS, autocast_dtype, native_bf16, resolve_precision
 from pipeline.params.train import PRECISIONS as PARAMS_PRECISIONS
 from tests.fixtures.imports import ROOT
 from tests.model.test_model import _camera, batch, tiny
@@ -23,7 +22,6 @@ CPU = torch.device("cpu")
 
 def test_precision_names_and_resolution() -> None:
     assert PRECISIONS == PARAMS_PRECISIONS  # params.yaml's check and the loop know the same names
-    assert PRECISION_SCOPES == PARAMS_SCOPES
     assert resolve_precision("fp32", CPU) == "fp32" and resolve_precision("bf16", CPU) == "bf16"
     assert resolve_precision("auto", CPU) == ("bf16" if native_bf16(CPU) else "fp32")
     assert autocast_dtype("fp32") is None and autocast_dtype("bf16") is torch.bfloat16
